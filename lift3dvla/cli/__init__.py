@@ -1,0 +1,54 @@
+"""The ``lift3dvla`` console script.
+
+``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (configs, ``--print_config``,
+dotted overrides); ``collect``, ``eval`` and ``sweep`` are ours, each a module with ``main(argv)``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+# subcommand -> module with ``main(argv: list[str]) -> int``; commands not built yet say so.
+OWN_COMMANDS = {
+    "collect": "lift3dvla.cli.collect",
+    "eval": None,
+    "sweep": None,
+}
+
+USAGE = f"""usage: lift3dvla <command> [options]
+
+commands:
+  {', '.join(LIGHTNING_COMMANDS):<28} train / evaluate with LightningCLI: lift3dvla fit -c config.yaml
+  collect                      record MetaWorld demonstrations with point clouds
+  eval                         roll out a policy checkpoint in MetaWorld (not available yet)
+  sweep                        run an Optuna sweep file (not available yet)
+
+`lift3dvla <command> --help` shows the command's options."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command in LIGHTNING_COMMANDS:
+        from lift3dvla.cli.lightning import run_lightning_cli
+
+        run_lightning_cli([command, *rest])
+        return 0
+    if command not in OWN_COMMANDS:
+        allowed = ", ".join([*LIGHTNING_COMMANDS, *OWN_COMMANDS])
+        print(f"lift3dvla: unknown command {command!r}; allowed: {allowed}\n\n{USAGE}", file=sys.stderr)
+        return 2
+    module = OWN_COMMANDS[command]
+    if module is None:
+        print(f"lift3dvla: command {command!r} is not available in this version yet", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(module).main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""Farthest point sampling and resampling to a fixed point count."""
+
+from __future__ import annotations
+
+import torch
+
+from lift3dvla.geometry.checks import check_points
+
+
+def gather_points(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Pick points by index, per batch element.
+
+    points: (B, N, C), index: (B, *S) long -> (B, *S, C).
+    """
+    batch = points.shape[0]
+    flat = index.reshape(batch, -1)
+    out = torch.gather(points, 1, flat.unsqueeze(-1).expand(-1, -1, points.shape[-1]))
+    return out.reshape(*index.shape, points.shape[-1])
+
+
+def farthest_point_sample(
+    points: torch.Tensor,
+    num_samples: int,
+    start_index: int | None = 0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """True farthest point sampling (each new point maximises its distance to those already picked).
+
+    points: (B, N, 3) -> indices (B, num_samples), distinct within each row.
+    start_index: the first point of every cloud (deterministic); None draws it at random.
+    """
+    check_points(points)
+    batch, n, _ = points.shape
+    if not 1 <= num_samples <= n:
+        raise ValueError(f"num_samples must be in [1, N={n}] (the cloud's point count), got {num_samples}")
+    if start_index is not None and not 0 <= start_index < n:
+        raise ValueError(f"start_index must be in [0, {n}) or None, got {start_index}")
+    device = points.device
+    pts = points.detach().float()
+    index = torch.empty(batch, num_samples, dtype=torch.long, device=device)
+    if start_index is None:
+        farthest = torch.randint(0, n, (batch,), device=device, generator=generator)
+    else:
+        farthest = torch.full((batch,), start_index, dtype=torch.long, device=device)
+    min_dist = torch.full((batch, n), float("inf"), device=device)
+    rows = torch.arange(batch, device=device)
+    for i in range(num_samples):
+        index[:, i] = farthest
+        latest = pts[rows, farthest].unsqueeze(1)  # B 1 3
+        min_dist = torch.minimum(min_dist, ((pts - latest) ** 2).sum(-1))
+        min_dist[rows, farthest] = -1.0  # never pick a point twice, even among duplicates
+        farthest = min_dist.argmax(-1)
+    return index
+
+
+def resample_indices(points: torch.Tensor, num_points: int, start_index: int | None = 0) -> torch.Tensor:
+    """Indices that bring one cloud to exactly ``num_points`` points.
+
+    points: (N, 3) -> (num_points,). N >= num_points: farthest point sampling. 0 < N < num_points:
+    every point once, then points repeated in order. N == 0: ValueError (never silent zero padding).
+    """
+    check_points(points, batched=False)
+    n = points.shape[0]
+    if num_points < 1:
+        raise ValueError(f"num_points must be >= 1, got {num_points}")
+    if n == 0:
+        raise ValueError("the point cloud is empty (0 points, e.g. after cropping); check the crop box")
+    if n >= num_points:
+        return farthest_point_sample(points.unsqueeze(0), num_points, start_index)[0]
+    return torch.arange(num_points, device=points.device) % n

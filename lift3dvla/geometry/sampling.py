@@ -47,7 +47,8 @@ def farthest_point_sample(
     for i in range(num_samples):
         index[:, i] = farthest
         latest = pts[rows, farthest].unsqueeze(1)  # B 1 3
-        min_dist = torch.minimum(min_dist, ((pts - latest) ** 2).sum(-1))
+        # In-place ops: at B=32, N=1024 this loop is bound by allocations, not arithmetic.
+        torch.minimum(min_dist, torch.sub(pts, latest).square_().sum(-1), out=min_dist)
         min_dist[rows, farthest] = -1.0  # never pick a point twice, even among duplicates
         farthest = min_dist.argmax(-1)
     return index

@@ -1,0 +1,75 @@
+"""Geometry and encoder speed on CPU: FPS, kNN, per-group Chamfer vs one naive Chamfer, encoder step.
+
+Shares are measured against the encoder's own forward+backward in the same run (noisy machines).
+Usage: python benchmarks/geometry.py [--batch 32] [--repeats 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import median_ms, report  # noqa: E402
+
+from lift3dvla.geometry import chamfer_l2, farthest_point_sample, gather_points, knn_group  # noqa: E402
+from lift3dvla.models import DEFAULT_WORKSPACE, LiftedPointEncoder  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--points", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--mask-ratio", type=float, default=0.6)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    lo, hi = (torch.tensor(v) for v in DEFAULT_WORKSPACE)
+    points = lo + torch.rand(args.batch, args.points, 3) * (hi - lo)
+    camera = torch.eye(4).expand(args.batch, 4, 4)
+
+    encoder = LiftedPointEncoder()
+    groups, k = encoder.tokenizer.num_groups, encoder.tokenizer.group_size
+    centers = gather_points(points, farthest_point_sample(points, groups))
+
+    def encoder_step() -> None:
+        encoder.zero_grad(set_to_none=True)
+        encoder(points, camera).pooled.square().mean().backward()
+
+    def tokenizer_step() -> None:
+        encoder.zero_grad(set_to_none=True)
+        encoder.tokenizer(points).tokens.square().mean().backward()
+
+    # Chamfer over the masked groups of the batch, with a prediction that needs gradients.
+    num_masked = round(args.mask_ratio * groups)
+    neighborhoods, _ = knn_group(points, centers, k)
+    target = neighborhoods[:, :num_masked].reshape(-1, k, 3)
+    pred = (target + 0.01 * torch.randn_like(target)).requires_grad_(True)
+
+    def chamfer_group() -> None:
+        chamfer_l2(pred, target).backward()
+
+    def chamfer_naive() -> None:  # one Chamfer over all masked points of each sample: a different loss
+        chamfer_l2(pred.reshape(args.batch, -1, 3), target.reshape(args.batch, -1, 3)).backward()
+
+    r = args.repeats
+    result = {
+        "batch": args.batch,
+        "threads": torch.get_num_threads(),
+        "fps_ms": median_ms(lambda: farthest_point_sample(points, groups), r),
+        "knn_ms": median_ms(lambda: knn_group(points, centers, k), r),
+        "chamfer_group_ms": median_ms(chamfer_group, r),
+        "chamfer_naive_ms": median_ms(chamfer_naive, max(2, r // 5), warmup=1),
+        "tokenizer_ms": median_ms(tokenizer_step, r),
+        "encoder_step_ms": median_ms(encoder_step, r),
+    }
+    result["tokenizer_share"] = result["tokenizer_ms"] / result["encoder_step_ms"]
+    result["chamfer_share"] = result["chamfer_group_ms"] / result["encoder_step_ms"]
+    report(result)
+
+
+if __name__ == "__main__":
+    main()

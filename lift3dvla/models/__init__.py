@@ -1,0 +1,15 @@
+"""Neural network modules (plain nn.Modules: no trainer logic)."""
+
+from lift3dvla.models.encoder import DEFAULT_WORKSPACE, EncoderOutput, LiftedPointEncoder
+from lift3dvla.models.lifting import VirtualPlaneEmbedding, face_coordinates
+from lift3dvla.models.tokenizer import PointTokenizer, PointTokens
+
+__all__ = [
+    "DEFAULT_WORKSPACE",
+    "EncoderOutput",
+    "LiftedPointEncoder",
+    "PointTokenizer",
+    "PointTokens",
+    "VirtualPlaneEmbedding",
+    "face_coordinates",
+]

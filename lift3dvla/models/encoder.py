@@ -1,0 +1,182 @@
+"""The lifted encoder: one timm ViT for point tokens (through the virtual-plane embedding) and images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import torch
+from torch import nn
+
+from lift3dvla.models.backbone import add_lora, create_vit, positional_grid
+from lift3dvla.models.lifting import FrontView, VirtualPlaneEmbedding
+from lift3dvla.models.tokenizer import PointTokenizer
+
+Trainable = Literal["all", "lora+tokenizer", "lora", "none"]
+TRAINABLE_SETS = ("all", "lora+tokenizer", "lora", "none")
+DEFAULT_WORKSPACE = ((-0.5, 0.2, 0.005), (0.5, 1.0, 0.6))  # MetaWorld table-top box, world frame (metres)
+EXPORT_FORMAT = "lift3dvla.encoder/1"
+
+
+class EncoderOutput(NamedTuple):
+    """tokens: (B, T, D) per-token features (no prefix tokens); pooled: (B, D) the backbone's pooling."""
+
+    tokens: torch.Tensor
+    pooled: torch.Tensor
+
+
+class LiftedPointEncoder(nn.Module):
+    """A 2D ViT that encodes point clouds (Lift3D-VLA's 2D model lifting) and, through the same blocks,
+    RGB images (the baseline path).
+
+    Args:
+        backbone: timm model name. CPU default: a width-192, 3-head ViT cut to ``depth`` = 6 blocks,
+            trained from scratch. Paper: e.g. ``vit_base_patch16_clip_224`` with ``pretrained_path``.
+        pretrained_path: local weights file or directory (never downloaded).
+        depth: keep the first ``depth`` blocks (None: all).
+        num_groups, group_size: tokenizer G and k.
+        workspace_min, workspace_max: the world box centres are normalised by (the data's crop box).
+        front_view: "camera" (Lift3D-VLA) or "fixed" (Lift3D) virtual-cube orientation.
+        lora_rank, lora_alpha, lora_dropout: LoRA on attention (rank 0: none).
+        trainable: which parameters learn: "all", "lora+tokenizer" (GC-MAE on a pretrained backbone),
+            "lora" (policy fine-tuning) or "none".
+    """
+
+    def __init__(
+        self,
+        backbone: str = "vit_tiny_patch16_224",
+        pretrained_path: str | None = None,
+        depth: int | None = 6,
+        num_groups: int = 128,
+        group_size: int = 32,
+        workspace_min: tuple[float, float, float] = DEFAULT_WORKSPACE[0],
+        workspace_max: tuple[float, float, float] = DEFAULT_WORKSPACE[1],
+        front_view: FrontView = "camera",
+        lora_rank: int = 0,
+        lora_alpha: float | None = None,
+        lora_dropout: float = 0.0,
+        trainable: Trainable = "all",
+    ) -> None:
+        super().__init__()
+        # Everything needed to rebuild this encoder from an export (see ``save_export``).
+        self.config = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+        if trainable not in TRAINABLE_SETS:
+            raise ValueError(f"trainable must be one of {TRAINABLE_SETS}, got {trainable!r}")
+        if trainable in ("lora", "lora+tokenizer") and lora_rank < 1:
+            raise ValueError(f"trainable={trainable!r} needs LoRA: set lora_rank >= 1 (got {lora_rank})")
+        self.vit = create_vit(backbone, pretrained_path, depth)
+        self.fixed_grid = pretrained_path is None  # the sine-cosine grid of a from-scratch ViT never learns
+        self.embed_dim = self.vit.embed_dim
+        self.tokenizer = PointTokenizer(self.embed_dim, num_groups, group_size)
+        # Points are mapped into the workspace by a similarity transform (centre, one scale) so that
+        # shapes are kept and groups have Point-MAE's unit-sphere scale; the cube's orientation is unchanged.
+        lo, hi = torch.tensor(workspace_min, dtype=torch.float32), torch.tensor(workspace_max, dtype=torch.float32)
+        self.register_buffer("workspace_center", (lo + hi) / 2, persistent=False)
+        self.register_buffer("workspace_scale", ((hi - lo) / 2).max(), persistent=False)
+        self.lifting = VirtualPlaneEmbedding(
+            tuple(((lo - self.workspace_center) / self.workspace_scale).tolist()),
+            tuple(((hi - self.workspace_center) / self.workspace_scale).tolist()),
+            front_view,
+        )
+        if lora_rank > 0:
+            add_lora(self.vit, lora_rank, lora_alpha, lora_dropout)
+        self.trainable = trainable
+        self.set_trainable(trainable)
+
+    @property
+    def num_prefix_tokens(self) -> int:
+        return self.vit.num_prefix_tokens
+
+    def set_trainable(self, trainable: Trainable) -> None:
+        """Turn requires_grad on exactly for the declared set (a fixed sine-cosine grid stays fixed)."""
+        if trainable not in TRAINABLE_SETS:
+            raise ValueError(f"trainable must be one of {TRAINABLE_SETS}, got {trainable!r}")
+        for name, param in self.named_parameters():
+            is_lora = "lora_" in name
+            param.requires_grad = {
+                "all": True,
+                "lora+tokenizer": is_lora or name.startswith("tokenizer."),
+                "lora": is_lora,
+                "none": False,
+            }[trainable]
+        if self.fixed_grid:
+            self.vit.pos_embed.requires_grad_(False)
+        self.trainable = self.config["trainable"] = trainable
+
+    def normalize_points(self, points: torch.Tensor) -> torch.Tensor:
+        """World-frame points (..., 3) -> workspace units (centre at 0, the box's longest half-side = 1)."""
+        return (points - self.workspace_center) / self.workspace_scale
+
+    def positional_grid(self) -> torch.Tensor:
+        """(D, h, w): the 2D grid the point tokens are lifted into."""
+        return positional_grid(self.vit)
+
+    def lifted_positions(self, centers: torch.Tensor, camera_to_world: torch.Tensor | None) -> torch.Tensor:
+        """centers: (B, G, 3) in workspace units -> PE_3D (B, G, D)."""
+        return self.lifting(centers, self.positional_grid(), camera_to_world)
+
+    def encode_tokens(self, tokens: torch.Tensor, positions: torch.Tensor) -> EncoderOutput:
+        """Run the ViT blocks on any subset of point tokens (e.g. GC-MAE's visible ones).
+
+        tokens, positions: (B, T, D) -> EncoderOutput with tokens (B, T, D).
+        """
+        vit = self.vit
+        batch = tokens.shape[0]
+        prefix = [t.expand(batch, -1, -1) for t in (vit.cls_token, vit.reg_token) if t is not None]
+        if prefix and not vit.no_embed_class:
+            prefix = [torch.cat(prefix, 1) + vit.pos_embed[:, : vit.num_prefix_tokens]]
+        x = torch.cat([*prefix, tokens + positions], dim=1)
+        x = vit.norm(vit.blocks(vit.norm_pre(vit.pos_drop(x))))
+        return EncoderOutput(x[:, vit.num_prefix_tokens :], vit.forward_head(x, pre_logits=True))
+
+    def forward(self, points: torch.Tensor, camera_to_world: torch.Tensor | None = None) -> EncoderOutput:
+        """points: (B, N, 3) world frame, camera_to_world: (B, 4, 4) -> tokens (B, G, D), pooled (B, D)."""
+        tokens, centers, _ = self.tokenizer(self.normalize_points(points))
+        return self.encode_tokens(tokens, self.lifted_positions(centers, camera_to_world))
+
+    def forward_image(self, images: torch.Tensor) -> EncoderOutput:
+        """images: (B, 3, H, W) normalised for the backbone -> tokens (B, h*w, D), pooled (B, D)."""
+        x = self.vit.forward_features(images)
+        return EncoderOutput(x[:, self.vit.num_prefix_tokens :], self.vit.forward_head(x, pre_logits=True))
+
+    def save_export(self, path: str | Path) -> None:
+        """Write the encoder alone: its weights and the config that rebuilds it (stage 2 loads this)."""
+        torch.save({"format": EXPORT_FORMAT, "config": self.config, "state_dict": self.state_dict()}, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        trainable: Trainable | None = None,
+        lora_rank: int | None = None,
+        lora_alpha: float | None = None,
+        lora_dropout: float = 0.0,
+    ) -> "LiftedPointEncoder":
+        """Rebuild an encoder from an export (``save_export``) or from a GC-MAE Lightning checkpoint.
+
+        For fine-tuning, ``lora_rank`` adds LoRA to an encoder that has none (the paper's r = 2) and
+        ``trainable`` redeclares what learns; everything else comes from the export.
+        """
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+        if isinstance(blob, dict) and "encoder_export" in blob:  # a Lightning checkpoint of stage 1
+            blob = blob["encoder_export"]
+        if not isinstance(blob, dict) or blob.get("format") != EXPORT_FORMAT:
+            raise ValueError(
+                f"{path} is not a lift3dvla encoder export or GC-MAE checkpoint (expected format {EXPORT_FORMAT!r})"
+            )
+        # The weights come from the export, not from the original pretrained file (which may be elsewhere).
+        config = {**blob["config"], "pretrained_path": None, "trainable": "all"}
+        encoder = cls(**config)
+        try:
+            encoder.load_state_dict(blob["state_dict"])
+        except RuntimeError as err:
+            raise ValueError(f"{path}: weights do not match their own config: {str(err).splitlines()[0]}") from err
+        encoder.config.update(pretrained_path=blob["config"].get("pretrained_path"))
+        encoder.fixed_grid = encoder.config["pretrained_path"] is None
+        if lora_rank:
+            if encoder.config["lora_rank"]:
+                raise ValueError(f"{path} already has LoRA (rank {encoder.config['lora_rank']}); leave lora_rank unset")
+            add_lora(encoder.vit, lora_rank, lora_alpha, lora_dropout)
+            encoder.config.update(lora_rank=lora_rank, lora_alpha=lora_alpha, lora_dropout=lora_dropout)
+        encoder.set_trainable(trainable or blob["config"]["trainable"])
+        return encoder

@@ -1,0 +1,139 @@
+"""Geometry-Centric MAE (stage 1): reconstruct the masked neighbourhoods of the present cloud (static
+branch) and forecast the next frame's geometry around the visible centres (dynamic branch).
+
+Parts in the order of METHOD.md: masking, lifted encoder on visible tokens, static decoder, dynamic
+decoder, per-group Chamfer L2 losses, L = L_static + lambda * L_dynamic.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import torch
+from timm.models.vision_transformer import Block
+from torch import nn
+
+from lift3dvla.geometry import chamfer_l2, gather_points, knn_group
+from lift3dvla.models.encoder import LiftedPointEncoder
+from lift3dvla.models.masking import MaskType, TokenMask, mask_tokens, num_masked_tokens
+
+Objective = Literal["full", "static", "dynamic"]
+OBJECTIVES = ("full", "static", "dynamic")
+
+
+class PointDecoder(nn.Module):
+    """Transformer blocks over (token + position) that end in a point head: (B, T, D) -> (B, T, k, 3).
+
+    Positions are added before every block, as in Point-MAE's decoder.
+    """
+
+    def __init__(self, dim: int, depth: int, num_heads: int, group_size: int) -> None:
+        super().__init__()
+        if depth < 1:
+            raise ValueError(f"decoder_depth must be >= 1, got {depth}")
+        if dim % num_heads:
+            raise ValueError(f"decoder_heads={num_heads} must divide the encoder width {dim}")
+        self.blocks = nn.ModuleList(Block(dim, num_heads, qkv_bias=True) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim)
+        self.head = nn.Linear(dim, group_size * 3)
+        self.group_size = group_size
+
+    def forward(self, tokens: torch.Tensor, positions: torch.Tensor, num_out: int) -> torch.Tensor:
+        """Predict point groups for the last ``num_out`` tokens."""
+        x = tokens
+        for block in self.blocks:
+            x = block(x + positions)
+        out = self.head(self.norm(x[:, -num_out:]))  # B T' k*3
+        return out.reshape(*out.shape[:2], self.group_size, 3)
+
+
+class GCMAEOutput(NamedTuple):
+    """Losses (scalars; a branch that is off is zero) and what the views need: mask, static
+    prediction (B, M, k, 3) and dynamic forecast (B, V, k, 3), each relative to its centre (None when off)."""
+
+    loss: torch.Tensor
+    static: torch.Tensor
+    dynamic: torch.Tensor
+    mask: TokenMask
+    centers: torch.Tensor
+    static_pred: torch.Tensor | None
+    dynamic_pred: torch.Tensor | None
+
+
+class GCMAEModel(nn.Module):
+    """The lifted encoder plus the two GC-MAE decoders.
+
+    Args:
+        encoder: the lifted encoder being pretrained (kept after stage 1; the decoders are dropped).
+        mask_ratio: fraction of the G tokens hidden from the encoder (paper best: 0.6).
+        mask_type: "random" or "block".
+        decoder_depth, decoder_heads: each decoder's shape (paper: 4 layers, 8 heads).
+        objective: "full", "static" or "dynamic" (the component ablation).
+        dynamic_weight: lambda in L = L_static + lambda * L_dynamic.
+    """
+
+    def __init__(
+        self,
+        encoder: LiftedPointEncoder,
+        mask_ratio: float = 0.6,
+        mask_type: MaskType = "random",
+        decoder_depth: int = 4,
+        decoder_heads: int = 8,
+        objective: Objective = "full",
+        dynamic_weight: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+        if dynamic_weight < 0:
+            raise ValueError(f"dynamic_weight (lambda) must be >= 0, got {dynamic_weight}")
+        if mask_type not in ("random", "block"):
+            raise ValueError(f"mask_type must be 'random' or 'block', got {mask_type!r}")
+        num_masked_tokens(encoder.tokenizer.num_groups, mask_ratio)  # fail now, not at the first batch
+        self.encoder = encoder
+        self.mask_ratio, self.mask_type, self.objective, self.dynamic_weight = mask_ratio, mask_type, objective, dynamic_weight
+        dim, k = encoder.embed_dim, encoder.tokenizer.group_size
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
+        nn.init.trunc_normal_(self.mask_token, std=0.02)
+        self.static_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
+        self.dynamic_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
+
+    def forward(
+        self,
+        points: torch.Tensor,
+        next_points: torch.Tensor,
+        camera_to_world: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> GCMAEOutput:
+        """points, next_points: (B, N, 3) world-frame clouds at t and t + d; camera_to_world: (B, 4, 4).
+        Losses and predictions are in the encoder's workspace units."""
+        encoder = self.encoder
+        points, next_points = encoder.normalize_points(points), encoder.normalize_points(next_points)
+        tokens, centers, neighborhoods = encoder.tokenizer(points)
+        positions = encoder.lifted_positions(centers, camera_to_world)
+        mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
+        visible = encoder.encode_tokens(gather_points(tokens, mask.visible), gather_points(positions, mask.visible)).tokens
+        visible_pos = gather_points(positions, mask.visible)
+        zero = points.new_zeros(())
+        static = dynamic = zero
+        static_pred = dynamic_pred = None
+        k = encoder.tokenizer.group_size
+
+        if self.objective in ("full", "static"):
+            masked_pos = gather_points(positions, mask.masked)
+            num_masked = masked_pos.shape[1]
+            queries = self.mask_token.expand(points.shape[0], num_masked, -1)
+            static_pred = self.static_decoder(
+                torch.cat([visible, queries], 1), torch.cat([visible_pos, masked_pos], 1), num_masked
+            )
+            target = gather_points(neighborhoods.flatten(2), mask.masked).unflatten(-1, (k, 3))  # B M k 3
+            static = chamfer_l2(static_pred.flatten(0, 1), target.flatten(0, 1))
+
+        if self.objective in ("full", "dynamic"):
+            visible_centers = gather_points(centers, mask.visible)
+            future, _ = knn_group(next_points, visible_centers, k)  # B V k 3, relative to today's centres
+            dynamic_pred = self.dynamic_decoder(visible, visible_pos, visible.shape[1])
+            dynamic = chamfer_l2(dynamic_pred.flatten(0, 1), future.flatten(0, 1))
+
+        loss = static + self.dynamic_weight * dynamic
+        return GCMAEOutput(loss, static, dynamic, mask, centers, static_pred, dynamic_pred)

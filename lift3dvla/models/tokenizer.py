@@ -1,0 +1,79 @@
+"""Point-cloud tokenizer: FPS centres, kNN neighbourhoods, a shared point MLP with max-pooling."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from lift3dvla.geometry import farthest_point_sample, gather_points, knn_group
+
+
+class PointTokens(NamedTuple):
+    """tokens: (B, G, D); centers: (B, G, 3) world frame; neighborhoods: (B, G, k, 3) relative to centres."""
+
+    tokens: torch.Tensor
+    centers: torch.Tensor
+    neighborhoods: torch.Tensor
+
+
+class PointGroupEmbed(nn.Module):
+    """A mini-PointNet shared by all groups (as Point-MAE's group encoder): per-point MLP, max-pool over the
+    group, then a normalised projection to the encoder width. (B, G, k, 3) -> (B, G, D).
+
+    The per-point layers run on B*G*k points (131k for a batch of 32), so they are kept narrow and
+    without per-point normalisation: on a CPU they would otherwise cost more than the whole ViT.
+    """
+
+    def __init__(self, embed_dim: int, hidden_dims: tuple[int, ...] = (32, 64)) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = 3
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, hidden), nn.ReLU(inplace=True)]
+            width = hidden
+        # The last ReLU moves after the max-pool (ReLU is monotone, so the result is the same) and
+        # then touches G values per group instead of k.
+        self.point_mlp = nn.Sequential(*layers[:-1])
+        self.proj = nn.Sequential(nn.ReLU(), nn.LayerNorm(width), nn.Linear(width, embed_dim))
+
+    def forward(self, neighborhoods: torch.Tensor) -> torch.Tensor:
+        features = self.point_mlp(neighborhoods)  # B G k C
+        return self.proj(features.max(dim=2).values)  # B G D
+
+
+class PointTokenizer(nn.Module):
+    """Points (B, N, 3) -> PointTokens with G = ``num_groups`` tokens of ``group_size`` points each.
+
+    ``fps_start``: index of the first FPS centre (deterministic); None draws it at random per cloud.
+    """
+
+    def __init__(
+        self,
+        embed_dim: int,
+        num_groups: int = 128,
+        group_size: int = 32,
+        hidden_dims: tuple[int, ...] = (32, 64),
+        fps_start: int | None = 0,
+    ) -> None:
+        super().__init__()
+        if num_groups < 1 or group_size < 1:
+            raise ValueError(f"num_groups and group_size must be >= 1, got {num_groups} and {group_size}")
+        self.num_groups, self.group_size, self.fps_start = num_groups, group_size, fps_start
+        self.embed = PointGroupEmbed(embed_dim, hidden_dims)
+
+    def group(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, 3) -> centers (B, G, 3), neighborhoods (B, G, k, 3)."""
+        n = points.shape[1] if points.dim() == 3 else 0
+        if self.num_groups > n:
+            raise ValueError(f"num_groups={self.num_groups} is larger than the cloud's {n} points; use num_groups <= {n}")
+        if self.group_size > n:
+            raise ValueError(f"group_size={self.group_size} is larger than the cloud's {n} points; use group_size <= {n}")
+        centers = gather_points(points, farthest_point_sample(points, self.num_groups, self.fps_start))
+        neighborhoods, _ = knn_group(points, centers, self.group_size)
+        return centers, neighborhoods
+
+    def forward(self, points: torch.Tensor) -> PointTokens:
+        centers, neighborhoods = self.group(points)
+        return PointTokens(self.embed(neighborhoods), centers, neighborhoods)

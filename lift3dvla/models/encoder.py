@@ -139,9 +139,12 @@ class LiftedPointEncoder(nn.Module):
         x = self.vit.forward_features(images)
         return EncoderOutput(x[:, self.vit.num_prefix_tokens :], self.vit.forward_head(x, pre_logits=True))
 
+    def export(self) -> dict:
+        """The encoder alone: its weights and the config that rebuilds it (``load`` reads this)."""
+        return {"format": EXPORT_FORMAT, "config": dict(self.config), "state_dict": self.state_dict()}
+
     def save_export(self, path: str | Path) -> None:
-        """Write the encoder alone: its weights and the config that rebuilds it (stage 2 loads this)."""
-        torch.save({"format": EXPORT_FORMAT, "config": self.config, "state_dict": self.state_dict()}, path)
+        torch.save(self.export(), path)
 
     @classmethod
     def load(

@@ -98,6 +98,10 @@ class GCMAEModel(nn.Module):
         self.static_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
         self.dynamic_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
 
+    def encode_visible(self, tokens: torch.Tensor, positions: torch.Tensor, mask: TokenMask) -> torch.Tensor:
+        """The encoder sees the visible tokens only. tokens, positions: (B, G, D) -> (B, V, D)."""
+        return self.encoder.encode_tokens(gather_points(tokens, mask.visible), gather_points(positions, mask.visible)).tokens
+
     def forward(
         self,
         points: torch.Tensor,
@@ -112,7 +116,7 @@ class GCMAEModel(nn.Module):
         tokens, centers, neighborhoods = encoder.tokenizer(points)
         positions = encoder.lifted_positions(centers, camera_to_world)
         mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
-        visible = encoder.encode_tokens(gather_points(tokens, mask.visible), gather_points(positions, mask.visible)).tokens
+        visible = self.encode_visible(tokens, positions, mask)
         visible_pos = gather_points(positions, mask.visible)
         zero = points.new_zeros(())
         static = dynamic = zero

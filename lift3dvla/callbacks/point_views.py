@@ -1,0 +1,88 @@
+"""TensorBoard views of what GC-MAE learned: visible groups, ground truth, static reconstruction and
+dynamic forecast of one validation sample, as a 3D mesh summary and a 2D image."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from lightning.pytorch import Callback, LightningModule, Trainer  # noqa: E402
+from lightning.pytorch.loggers import TensorBoardLogger  # noqa: E402
+from lightning.pytorch.utilities import rank_zero_only  # noqa: E402
+
+from lift3dvla.geometry import gather_points  # noqa: E402
+
+# name -> RGB colour of each point set in the views
+SETS = {
+    "visible": (150, 150, 150),
+    "ground truth": (40, 170, 60),
+    "static reconstruction": (220, 50, 50),
+    "dynamic forecast": (40, 90, 220),
+}
+
+
+def gcmae_views(pl_module: LightningModule, batch: dict) -> dict[str, np.ndarray]:
+    """Point sets (in workspace units) of the first sample of ``batch``: name -> (P, 3)."""
+    sample = {k: v[:1] for k, v in batch.items() if torch.is_tensor(v)}
+    out = pl_module(sample)
+    encoder = pl_module.encoder
+    centers, neighborhoods = encoder.tokenizer.group(encoder.normalize_points(sample["points"]))
+
+    def absolute(groups: torch.Tensor, index: torch.Tensor) -> np.ndarray:  # (1, T, k, 3) + centres
+        return (groups + gather_points(centers, index).unsqueeze(2)).reshape(-1, 3).float().cpu().numpy()
+
+    k3 = neighborhoods.flatten(2)
+    views = {
+        "visible": absolute(gather_points(k3, out.mask.visible).unflatten(-1, (-1, 3)), out.mask.visible),
+        "ground truth": absolute(gather_points(k3, out.mask.masked).unflatten(-1, (-1, 3)), out.mask.masked),
+    }
+    if out.static_pred is not None:
+        views["static reconstruction"] = absolute(out.static_pred, out.mask.masked)
+    if out.dynamic_pred is not None:
+        views["dynamic forecast"] = absolute(out.dynamic_pred, out.mask.visible)
+    return views
+
+
+def views_figure(views: dict[str, np.ndarray]) -> plt.Figure:
+    """Top (x-y) and side (x-z) projections of each point set."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
+    for ax, (i, j, title) in zip(axes, [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]):
+        for name, pts in views.items():
+            ax.scatter(pts[:, i], pts[:, j], s=2, color=np.array(SETS[name]) / 255, label=name)
+        ax.set_title(title)
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].legend(loc="lower left", fontsize=7, markerscale=4)
+    fig.tight_layout()
+    return fig
+
+
+class PointCloudViews(Callback):
+    """Every ``every_n_steps`` training steps (checked at validation), log the views of the first
+    validation sample under ``views/`` to TensorBoard."""
+
+    def __init__(self, every_n_steps: int = 200) -> None:
+        if every_n_steps < 1:
+            raise ValueError(f"every_n_steps must be >= 1, got {every_n_steps}")
+        self.every_n_steps = every_n_steps
+        self._last_step: int | None = None
+
+    @rank_zero_only
+    @torch.no_grad()
+    def on_validation_batch_end(self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        step = trainer.global_step
+        if batch_idx != 0 or trainer.sanity_checking or not isinstance(trainer.logger, TensorBoardLogger):
+            return
+        if self._last_step is not None and step - self._last_step < self.every_n_steps:
+            return
+        self._last_step = step
+        views = gcmae_views(pl_module, batch)
+        writer = trainer.logger.experiment
+        vertices = np.concatenate(list(views.values()))
+        colors = np.concatenate([np.tile(SETS[n], (len(p), 1)) for n, p in views.items()]).astype(np.uint8)
+        writer.add_mesh("views/point_cloud", vertices=torch.from_numpy(vertices)[None], colors=torch.from_numpy(colors)[None], global_step=step)
+        fig = views_figure(views)
+        writer.add_figure("views/projections", fig, global_step=step)
+        plt.close(fig)

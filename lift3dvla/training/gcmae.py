@@ -1,0 +1,84 @@
+"""Stage 1: Geometry-Centric MAE pretraining of the lifted encoder."""
+
+from __future__ import annotations
+
+import torch
+from lightning.pytorch import LightningModule
+
+from lift3dvla.models import LiftedPointEncoder
+from lift3dvla.models.gcmae import GCMAEModel, GCMAEOutput, Objective
+from lift3dvla.models.masking import MaskType
+from lift3dvla.training.optim import adamw_cosine
+
+
+class GCMAE(LightningModule):
+    """GC-MAE pretraining. Batches are dicts with ``points`` and ``next_points`` (B, N, 3) world frame
+    and ``camera_to_world`` (B, 4, 4) (``lift3dvla.data.GeometryDataModule``).
+
+    Args:
+        encoder: the lifted encoder; its ``trainable`` declares what learns (LoRA + tokenizer for a
+            pretrained backbone, everything for the from-scratch CPU default).
+        mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight: see GCMAEModel.
+        lr, weight_decay, betas, warmup_fraction: AdamW with cosine decay after linear warm-up.
+    """
+
+    def __init__(
+        self,
+        encoder: LiftedPointEncoder | None = None,
+        mask_ratio: float = 0.6,
+        mask_type: MaskType = "random",
+        decoder_depth: int = 4,
+        decoder_heads: int = 8,
+        objective: Objective = "full",
+        dynamic_weight: float = 1.0,
+        lr: float = 1e-4,
+        weight_decay: float = 0.05,
+        betas: tuple[float, float] = (0.9, 0.999),
+        warmup_fraction: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["encoder"])
+        encoder = encoder if encoder is not None else LiftedPointEncoder()
+        self.model = GCMAEModel(encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight)
+
+    @property
+    def encoder(self) -> LiftedPointEncoder:
+        return self.model.encoder
+
+    def setup(self, stage: str) -> None:
+        # A data module whose clouds are too small for the tokenizer fails here, before any step.
+        datamodule = getattr(self.trainer, "datamodule", None)
+        num_points = getattr(datamodule, "num_points", None)
+        tokenizer = self.encoder.tokenizer
+        if num_points is not None and num_points < max(tokenizer.num_groups, tokenizer.group_size):
+            raise ValueError(
+                f"data num_points={num_points} is smaller than the tokenizer's num_groups={tokenizer.num_groups} "
+                f"or group_size={tokenizer.group_size}; use num_points >= {max(tokenizer.num_groups, tokenizer.group_size)}"
+            )
+
+    def forward(self, batch: dict) -> GCMAEOutput:
+        return self.model(batch["points"], batch["next_points"], batch.get("camera_to_world"))
+
+    def _common_step(self, batch: dict, stage: str) -> GCMAEOutput:
+        out = self(batch)
+        metrics = {f"{stage}/loss": out.loss, f"{stage}/static": out.static, f"{stage}/dynamic": out.dynamic}
+        self.log_dict(metrics, prog_bar=stage == "train", batch_size=batch["points"].shape[0], sync_dist=stage != "train")
+        return out
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        return self._common_step(batch, "train").loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._common_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._common_step(batch, "test")
+
+    def configure_optimizers(self) -> dict:
+        h = self.hparams
+        return adamw_cosine(self, h.lr, h.weight_decay, tuple(h.betas), h.warmup_fraction)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # The encoder alone, with its config, inside every checkpoint: stage 2 loads it by path
+        # (LiftedPointEncoder.load) without knowing about GC-MAE or its decoders.
+        checkpoint["encoder_export"] = self.encoder.export()

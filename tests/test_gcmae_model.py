@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from lift3dvla.geometry import gather_points, knn_group
+from lift3dvla.geometry import gather_groups, gather_points, knn_group
 from lift3dvla.models import LiftedPointEncoder
 from lift3dvla.models.gcmae import GCMAEModel
 from lift3dvla.models.masking import mask_tokens
@@ -82,15 +82,14 @@ def test_perfect_prediction_gives_zero_loss():
     encoder = model.encoder
     centers, groups = encoder.tokenizer.group(encoder.normalize_points(points))
     mask = mask_tokens(centers, model.mask_ratio, generator=torch.Generator().manual_seed(5))
-    flat = groups.flatten(2)
-    model.static_decoder = Oracle(gather_points(flat, mask.masked).unflatten(-1, (K, 3)))
+    model.static_decoder = Oracle(gather_groups(groups, mask.masked))
     # With P_{t+d} = P_t the k nearest future points of a visible centre are its own group.
-    model.dynamic_decoder = Oracle(gather_points(flat, mask.visible).unflatten(-1, (K, 3)))
+    model.dynamic_decoder = Oracle(gather_groups(groups, mask.visible))
     out = model(points, points, cam, generator=torch.Generator().manual_seed(5))
     assert out.static.item() == pytest.approx(0.0, abs=1e-10)
     assert out.dynamic.item() == pytest.approx(0.0, abs=1e-10)
     # ...and a wrong one does not.
-    model.static_decoder = Oracle(gather_points(flat, mask.masked).unflatten(-1, (K, 3)) + 0.05)
+    model.static_decoder = Oracle(gather_groups(groups, mask.masked) + 0.05)
     assert model(points, points, cam, generator=torch.Generator().manual_seed(5)).static.item() > 1e-3
 
 

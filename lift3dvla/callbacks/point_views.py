@@ -13,7 +13,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer  # noqa: E402
 from lightning.pytorch.loggers import TensorBoardLogger  # noqa: E402
 from lightning.pytorch.utilities import rank_zero_only  # noqa: E402
 
-from lift3dvla.geometry import gather_points  # noqa: E402
+from lift3dvla.geometry import gather_groups, gather_points  # noqa: E402
 
 # name -> RGB colour of each point set in the views
 SETS = {
@@ -26,18 +26,17 @@ SETS = {
 
 def gcmae_views(pl_module: LightningModule, batch: dict) -> dict[str, np.ndarray]:
     """Point sets (in workspace units) of the first sample of ``batch``: name -> (P, 3)."""
-    sample = {k: v[:1] for k, v in batch.items() if torch.is_tensor(v)}
-    out = pl_module(sample)
-    encoder = pl_module.encoder
-    centers, neighborhoods = encoder.tokenizer.group(encoder.normalize_points(sample["points"]))
+    model = pl_module.model
+    frames = model.group(batch["points"][:1], batch["next_points"][:1])
+    camera = batch.get("camera_to_world")
+    out = model.forward_grouped(frames, None if camera is None else camera[:1])
 
     def absolute(groups: torch.Tensor, index: torch.Tensor) -> np.ndarray:  # (1, T, k, 3) + centres
-        return (groups + gather_points(centers, index).unsqueeze(2)).reshape(-1, 3).float().cpu().numpy()
+        return (groups + gather_points(frames.centers, index).unsqueeze(2)).reshape(-1, 3).float().cpu().numpy()
 
-    k3 = neighborhoods.flatten(2)
     views = {
-        "visible": absolute(gather_points(k3, out.mask.visible).unflatten(-1, (-1, 3)), out.mask.visible),
-        "ground truth": absolute(gather_points(k3, out.mask.masked).unflatten(-1, (-1, 3)), out.mask.masked),
+        "visible": absolute(gather_groups(frames.neighborhoods, out.mask.visible), out.mask.visible),
+        "ground truth": absolute(gather_groups(frames.neighborhoods, out.mask.masked), out.mask.masked),
     }
     if out.static_pred is not None:
         views["static reconstruction"] = absolute(out.static_pred, out.mask.masked)

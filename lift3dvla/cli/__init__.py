@@ -50,5 +50,3 @@ def main(argv: list[str] | None = None) -> int:
     return int(importlib.import_module(module).main(rest) or 0)
 
 
-if __name__ == "__main__":
-    sys.exit(main())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI
 
@@ -16,6 +18,7 @@ def run_lightning_cli(args: list[str]) -> LightningCLI:
         LightningDataModule,
         subclass_mode_model=True,
         subclass_mode_data=True,
-        args=args,
+        # From the console script the arguments are sys.argv's; LightningCLI warns when given both.
+        args=None if args == sys.argv[1:] else args,
         save_config_kwargs={"overwrite": True},
     )

@@ -10,7 +10,7 @@ from lift3dvla.geometry.camera import (
 )
 from lift3dvla.geometry.chamfer import chamfer_l2
 from lift3dvla.geometry.grouping import knn, knn_group
-from lift3dvla.geometry.sampling import farthest_point_sample, gather_points, resample_indices
+from lift3dvla.geometry.sampling import farthest_point_sample, gather_groups, gather_points, resample_indices
 
 __all__ = [
     "camera_intrinsics",
@@ -20,6 +20,7 @@ __all__ = [
     "depth_to_camera_points",
     "depth_to_world_points",
     "farthest_point_sample",
+    "gather_groups",
     "gather_points",
     "knn",
     "knn_group",

@@ -18,6 +18,11 @@ def gather_points(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return out.reshape(*index.shape, points.shape[-1])
 
 
+def gather_groups(groups: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Pick whole groups by index, per batch element. groups: (B, G, k, C), index: (B, T) -> (B, T, k, C)."""
+    return gather_points(groups.flatten(2), index).unflatten(-1, groups.shape[2:])
+
+
 def farthest_point_sample(
     points: torch.Tensor,
     num_samples: int,

@@ -1,13 +1,17 @@
 """Neural network modules (plain nn.Modules: no trainer logic)."""
 
 from lift3dvla.models.encoder import DEFAULT_WORKSPACE, EncoderOutput, LiftedPointEncoder
+from lift3dvla.models.heads import MLPActionHead
 from lift3dvla.models.lifting import VirtualPlaneEmbedding, face_coordinates
+from lift3dvla.models.pointnet import PointNetEncoder
 from lift3dvla.models.tokenizer import PointTokenizer, PointTokens
 
 __all__ = [
     "DEFAULT_WORKSPACE",
     "EncoderOutput",
     "LiftedPointEncoder",
+    "MLPActionHead",
+    "PointNetEncoder",
     "PointTokenizer",
     "PointTokens",
     "VirtualPlaneEmbedding",

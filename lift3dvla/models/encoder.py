@@ -8,13 +8,15 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
+from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
 from lift3dvla.models.backbone import add_lora, create_vit, positional_grid
 from lift3dvla.models.lifting import FrontView, VirtualPlaneEmbedding
 from lift3dvla.models.tokenizer import PointTokenizer
+from lift3dvla.models.workspace import WorkspaceNormalization
 
 Trainable = Literal["all", "lora+tokenizer", "lora", "none"]
 TRAINABLE_SETS = ("all", "lora+tokenizer", "lora", "none")
-DEFAULT_WORKSPACE = ((-0.5, 0.2, 0.005), (0.5, 1.0, 0.6))  # MetaWorld table-top box, world frame (metres)
+DEFAULT_WORKSPACE = METAWORLD_WORKSPACE
 EXPORT_FORMAT = "lift3dvla.encoder/1"
 
 
@@ -40,6 +42,8 @@ class LiftedPointEncoder(nn.Module):
         lora_rank, lora_alpha, lora_dropout: LoRA on attention (rank 0: none).
         trainable: which parameters learn: "all", "lora+tokenizer" (GC-MAE on a pretrained backbone),
             "lora" (policy fine-tuning) or "none".
+        image_path: whether images go through this encoder (the RGB baseline): only then can the patch
+            embedding learn, since point tokens bypass it (and DDP refuses parameters without gradients).
     """
 
     def __init__(
@@ -56,6 +60,7 @@ class LiftedPointEncoder(nn.Module):
         lora_alpha: float | None = None,
         lora_dropout: float = 0.0,
         trainable: Trainable = "all",
+        image_path: bool = False,
     ) -> None:
         super().__init__()
         # Everything needed to rebuild this encoder from an export (see ``save_export``).
@@ -66,18 +71,11 @@ class LiftedPointEncoder(nn.Module):
             raise ValueError(f"trainable={trainable!r} needs LoRA: set lora_rank >= 1 (got {lora_rank})")
         self.vit = create_vit(backbone, pretrained_path, depth)
         self.fixed_grid = pretrained_path is None  # the sine-cosine grid of a from-scratch ViT never learns
+        self.image_path = image_path
         self.embed_dim = self.vit.embed_dim
         self.tokenizer = PointTokenizer(self.embed_dim, num_groups, group_size)
-        # Points are mapped into the workspace by a similarity transform (centre, one scale) so that
-        # shapes are kept and groups have Point-MAE's unit-sphere scale; the cube's orientation is unchanged.
-        lo, hi = torch.tensor(workspace_min, dtype=torch.float32), torch.tensor(workspace_max, dtype=torch.float32)
-        self.register_buffer("workspace_center", (lo + hi) / 2, persistent=False)
-        self.register_buffer("workspace_scale", ((hi - lo) / 2).max(), persistent=False)
-        self.lifting = VirtualPlaneEmbedding(
-            tuple(((lo - self.workspace_center) / self.workspace_scale).tolist()),
-            tuple(((hi - self.workspace_center) / self.workspace_scale).tolist()),
-            front_view,
-        )
+        self.workspace = WorkspaceNormalization(workspace_min, workspace_max)
+        self.lifting = VirtualPlaneEmbedding(*self.workspace.box, front_view)
         if lora_rank > 0:
             add_lora(self.vit, lora_rank, lora_alpha, lora_dropout)
         self.trainable = trainable
@@ -101,11 +99,13 @@ class LiftedPointEncoder(nn.Module):
             }[trainable]
         if self.fixed_grid:
             self.vit.pos_embed.requires_grad_(False)
+        if not self.image_path:
+            self.vit.patch_embed.requires_grad_(False)
         self.trainable = self.config["trainable"] = trainable
 
     def normalize_points(self, points: torch.Tensor) -> torch.Tensor:
         """World-frame points (..., 3) -> workspace units (centre at 0, the box's longest half-side = 1)."""
-        return (points - self.workspace_center) / self.workspace_scale
+        return self.workspace(points)
 
     def positional_grid(self) -> torch.Tensor:
         """(D, h, w): the 2D grid the point tokens are lifted into."""

@@ -13,7 +13,7 @@ import torch
 from timm.models.vision_transformer import Block
 from torch import nn
 
-from lift3dvla.geometry import chamfer_l2, gather_points, knn_group
+from lift3dvla.geometry import chamfer_l2, gather_groups, gather_points, knn_group
 from lift3dvla.models.encoder import LiftedPointEncoder
 from lift3dvla.models.masking import MaskType, TokenMask, mask_tokens, num_masked_tokens
 
@@ -45,6 +45,15 @@ class PointDecoder(nn.Module):
             x = block(x + positions)
         out = self.head(self.norm(x[:, -num_out:]))  # B T' k*3
         return out.reshape(*out.shape[:2], self.group_size, 3)
+
+
+class GroupedFrames(NamedTuple):
+    """centers: (B, G, 3); neighborhoods: (B, G, k, 3) of frame t and future: (B, G, k, 3) of frame
+    t + d, both relative to the centres of frame t."""
+
+    centers: torch.Tensor
+    neighborhoods: torch.Tensor
+    future: torch.Tensor
 
 
 class GCMAEOutput(NamedTuple):
@@ -97,10 +106,58 @@ class GCMAEModel(nn.Module):
         nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.static_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
         self.dynamic_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
+        # A branch switched off by ``objective`` is kept (checkpoints of every ablation look alike)
+        # but frozen, so optimisers and DDP see only the parameters that get gradients.
+        self.static_decoder.requires_grad_(objective != "dynamic")
+        self.dynamic_decoder.requires_grad_(objective != "static")
+        self.mask_token.requires_grad_(objective != "dynamic")
 
     def encode_visible(self, tokens: torch.Tensor, positions: torch.Tensor, mask: TokenMask) -> torch.Tensor:
         """The encoder sees the visible tokens only. tokens, positions: (B, G, D) -> (B, V, D)."""
         return self.encoder.encode_tokens(gather_points(tokens, mask.visible), gather_points(positions, mask.visible)).tokens
+
+    def group(self, points: torch.Tensor, next_points: torch.Tensor) -> GroupedFrames:
+        """The geometry GC-MAE needs, with no learnable part (it can run in data workers).
+
+        points, next_points: (B, N, 3) world-frame clouds at t and t + d -> GroupedFrames in the
+        encoder's workspace units; ``future`` holds, for every centre of frame t, its k nearest points
+        of frame t + d relative to that centre.
+        """
+        encoder = self.encoder
+        points, next_points = encoder.normalize_points(points), encoder.normalize_points(next_points)
+        centers, neighborhoods = encoder.tokenizer.group(points)
+        future, _ = knn_group(next_points, centers, encoder.tokenizer.group_size)
+        return GroupedFrames(centers, neighborhoods, future)
+
+    def forward_grouped(
+        self, frames: GroupedFrames, camera_to_world: torch.Tensor | None = None, generator: torch.Generator | None = None
+    ) -> GCMAEOutput:
+        """Mask, encode the visible tokens, decode both branches and score them (losses in workspace units)."""
+        encoder = self.encoder
+        centers, neighborhoods, future = frames
+        tokens = encoder.tokenizer.embed(neighborhoods)
+        positions = encoder.lifted_positions(centers, camera_to_world)
+        mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
+        visible = self.encode_visible(tokens, positions, mask)
+        visible_pos = gather_points(positions, mask.visible)
+        static = dynamic = centers.new_zeros(())
+        static_pred = dynamic_pred = None
+
+        if self.objective in ("full", "static"):
+            masked_pos = gather_points(positions, mask.masked)
+            num_masked = masked_pos.shape[1]
+            queries = self.mask_token.expand(centers.shape[0], num_masked, -1)
+            static_pred = self.static_decoder(
+                torch.cat([visible, queries], 1), torch.cat([visible_pos, masked_pos], 1), num_masked
+            )
+            static = chamfer_l2(static_pred.flatten(0, 1), gather_groups(neighborhoods, mask.masked).flatten(0, 1))
+
+        if self.objective in ("full", "dynamic"):
+            dynamic_pred = self.dynamic_decoder(visible, visible_pos, visible.shape[1])
+            dynamic = chamfer_l2(dynamic_pred.flatten(0, 1), gather_groups(future, mask.visible).flatten(0, 1))
+
+        loss = static + self.dynamic_weight * dynamic
+        return GCMAEOutput(loss, static, dynamic, mask, centers, static_pred, dynamic_pred)
 
     def forward(
         self,
@@ -109,35 +166,6 @@ class GCMAEModel(nn.Module):
         camera_to_world: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> GCMAEOutput:
-        """points, next_points: (B, N, 3) world-frame clouds at t and t + d; camera_to_world: (B, 4, 4).
-        Losses and predictions are in the encoder's workspace units."""
-        encoder = self.encoder
-        points, next_points = encoder.normalize_points(points), encoder.normalize_points(next_points)
-        tokens, centers, neighborhoods = encoder.tokenizer(points)
-        positions = encoder.lifted_positions(centers, camera_to_world)
-        mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
-        visible = self.encode_visible(tokens, positions, mask)
-        visible_pos = gather_points(positions, mask.visible)
-        zero = points.new_zeros(())
-        static = dynamic = zero
-        static_pred = dynamic_pred = None
-        k = encoder.tokenizer.group_size
+        """points, next_points: (B, N, 3) world-frame clouds at t and t + d; camera_to_world: (B, 4, 4)."""
+        return self.forward_grouped(self.group(points, next_points), camera_to_world, generator)
 
-        if self.objective in ("full", "static"):
-            masked_pos = gather_points(positions, mask.masked)
-            num_masked = masked_pos.shape[1]
-            queries = self.mask_token.expand(points.shape[0], num_masked, -1)
-            static_pred = self.static_decoder(
-                torch.cat([visible, queries], 1), torch.cat([visible_pos, masked_pos], 1), num_masked
-            )
-            target = gather_points(neighborhoods.flatten(2), mask.masked).unflatten(-1, (k, 3))  # B M k 3
-            static = chamfer_l2(static_pred.flatten(0, 1), target.flatten(0, 1))
-
-        if self.objective in ("full", "dynamic"):
-            visible_centers = gather_points(centers, mask.visible)
-            future, _ = knn_group(next_points, visible_centers, k)  # B V k 3, relative to today's centres
-            dynamic_pred = self.dynamic_decoder(visible, visible_pos, visible.shape[1])
-            dynamic = chamfer_l2(dynamic_pred.flatten(0, 1), future.flatten(0, 1))
-
-        loss = static + self.dynamic_weight * dynamic
-        return GCMAEOutput(loss, static, dynamic, mask, centers, static_pred, dynamic_pred)

@@ -37,7 +37,7 @@ class GCMAE(LightningModule):
         warmup_fraction: float = 0.1,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=["encoder"])
+        self.save_hyperparameters()
         encoder = encoder if encoder is not None else LiftedPointEncoder()
         self.model = GCMAEModel(encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight)
 

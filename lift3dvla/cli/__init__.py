@@ -13,7 +13,7 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 # subcommand -> module with ``main(argv: list[str]) -> int``; commands not built yet say so.
 OWN_COMMANDS = {
     "collect": "lift3dvla.cli.collect",
-    "eval": None,
+    "eval": "lift3dvla.cli.eval",
     "sweep": None,
 }
 
@@ -22,7 +22,7 @@ USAGE = f"""usage: lift3dvla <command> [options]
 commands:
   {', '.join(LIGHTNING_COMMANDS):<28} train / evaluate with LightningCLI: lift3dvla fit -c config.yaml
   collect                      record MetaWorld demonstrations with point clouds
-  eval                         roll out a policy checkpoint in MetaWorld (not available yet)
+  eval                         roll out a policy checkpoint in MetaWorld, write eval.json
   sweep                        run an Optuna sweep file (not available yet)
 
 `lift3dvla <command> --help` shows the command's options."""

@@ -84,8 +84,13 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
+    import torch
+
     from lift3dvla.data.collect import CollectConfig, ConfigError, collect
     from lift3dvla.data.store import StoreError
+
+    # The per-frame tensors are small: extra intra-op threads only contend with the renderer's.
+    torch.set_num_threads(1)
 
     try:
         # The flags are named after the config's fields.

@@ -1,5 +1,6 @@
 """LightningModules: thin wiring of models, losses, optimisers and logging."""
 
 from lift3dvla.training.gcmae import GCMAE
+from lift3dvla.training.policy import SingleTaskPolicy
 
-__all__ = ["GCMAE"]
+__all__ = ["GCMAE", "SingleTaskPolicy"]

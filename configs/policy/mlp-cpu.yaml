@@ -1,0 +1,52 @@
+# Lift3D-VLA-dagger on CPU: the stage-1 encoder (frozen, LoRA r = 2) + a BatchNorm MLP head, one task,
+# with rollout evaluation in MetaWorld during training.
+#   lift3dvla fit -c configs/policy/mlp-cpu.yaml \
+#     --model.init_args.encoder_path runs/gcmae-cpu/version_0/checkpoints/encoder.pt \
+#     --data.init_args.data_dir runs/quickstart/data --data.init_args.tasks reach
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 30
+  log_every_n_steps: 10
+  check_val_every_n_epoch: 5
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: policy-mlp-cpu
+  callbacks:
+    - class_path: lift3dvla.callbacks.RolloutEvaluation
+      init_args:
+        every_n_epochs: 10
+        episodes: 10
+        workers: 2
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: rollout/success_mean
+        mode: max
+        save_last: true
+        save_on_train_epoch_end: true
+        filename: "best-{epoch:02d}"
+model:
+  class_path: lift3dvla.training.SingleTaskPolicy
+  init_args:
+    encoder_path: null   # stage-1 encoder.pt or GC-MAE checkpoint; null: see `encoder`
+    observation: points
+    lora_rank: 2
+    encoder_trainable: lora
+    horizon: 1
+    execute_steps: 1
+    hidden_dim: 256
+    num_layers: 3
+    lr: 1.0e-3
+data:
+  class_path: lift3dvla.data.ActionChunkDataModule
+  init_args:
+    data_dir: runs/quickstart/data
+    tasks: reach
+    batch_size: 32
+    num_workers: 1
+    horizon: 1
+    val_episodes: 0.1
+    seed: 0

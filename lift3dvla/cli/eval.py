@@ -1,0 +1,109 @@
+"""``lift3dvla eval``: roll a policy checkpoint out in MetaWorld and write the results as JSON.
+
+    lift3dvla eval --ckpt PATH --tasks button-press,reach --episodes 25 --seeds 0,1,2 --workers 2
+                   --out eval.json [--video-dir DIR] [--max-steps 200]
+
+eval.json: ``per_episode`` (task, seed, success, first_success_step, episode_return, steps, error),
+``per_task`` (success rate per evaluation seed, mean and std over seeds), ``overall`` (mean over
+tasks), and the checkpoint, its config and the package versions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or any(s < 0 for s in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds takes comma-separated integers >= 0, e.g. 0,1,2; got {text!r}")
+    return seeds
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lift3dvla eval", description="Evaluate a policy checkpoint in MetaWorld.")
+    parser.add_argument("--ckpt", required=True, help="policy checkpoint (.ckpt) written by lift3dvla fit")
+    parser.add_argument("--tasks", default=None, help="comma list of tasks or 'paper13' (default: the policy's training tasks)")
+    parser.add_argument("--episodes", type=int, default=25, help="rollouts per task and seed (default 25)")
+    parser.add_argument("--seeds", type=_seeds, default=[0], help="evaluation seeds, e.g. 0,1,2 (default 0)")
+    parser.add_argument("--workers", type=int, default=2, help="rollout processes (0: in this process; default 2)")
+    parser.add_argument("--max-steps", type=int, default=200, help="episode length limit (default 200)")
+    parser.add_argument("--out", default="eval.json", help="output JSON file (default eval.json)")
+    parser.add_argument("--video-dir", default=None, help="write the first episode of each task as a GIF here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    fail = build_parser().error
+    if args.episodes < 1:
+        fail(f"--episodes must be >= 1, got {args.episodes}")
+    if args.workers < 0:
+        fail(f"--workers must be >= 0, got {args.workers}")
+    if args.max_steps < 1:
+        fail(f"--max-steps must be >= 1, got {args.max_steps}")
+    out = Path(args.out)
+    if out.exists() and out.is_dir():
+        fail(f"--out {out} is a directory; give a file path such as {out / 'eval.json'}")
+
+    # Checks that need the checkpoint happen here, before any rollout starts.
+    import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo)
+    from lift3dvla.data.collect import package_versions
+    from lift3dvla.envs import ACTION_DIM, STATE_DIM, resolve_tasks
+    from lift3dvla.evaluation import evaluate, load_policy, summarize
+
+    try:
+        policy = load_policy(args.ckpt)
+        tasks = resolve_tasks(args.tasks) if args.tasks else list(policy.hparams.get("trained_tasks") or [])
+    except (ValueError, FileNotFoundError) as error:
+        fail(str(error))
+    if not tasks:
+        fail("--tasks is needed: the checkpoint does not record its training tasks")
+    dims = (policy.hparams.get("state_dim"), policy.hparams.get("action_dim"))
+    if dims != (STATE_DIM, ACTION_DIM):
+        fail(f"{args.ckpt} has state_dim={dims[0]}, action_dim={dims[1]}; MetaWorld needs {STATE_DIM} and {ACTION_DIM}")
+    config = {k: v for k, v in policy.hparams.items() if k not in ("encoder",)}
+    del policy
+
+    start = time.time()
+    results = evaluate(args.ckpt, tasks, args.seeds, args.episodes, args.workers, args.max_steps,
+                       record_first=args.video_dir is not None, progress=not args.no_progress)
+    summary = summarize(results, args.seeds, args.episodes)
+    if args.video_dir:
+        from lift3dvla.evaluation.video import write_gif
+
+        for result in results:
+            if result.frames:
+                write_gif(Path(args.video_dir) / f"{result.task}-seed{result.seed}.gif", result.frames)
+    report = {
+        "checkpoint": str(Path(args.ckpt).resolve()),
+        "tasks": tasks,
+        "seeds": args.seeds,
+        "episodes_per_seed": args.episodes,
+        "max_steps": args.max_steps,
+        "seconds": round(time.time() - start, 1),
+        "per_episode": [r.to_json() for r in results],
+        **summary,
+        "config": json.loads(json.dumps(config, default=str)),
+        "versions": package_versions(),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(out)
+    for task, row in summary["per_task"].items():
+        print(f"  {task:<28} success {row['success_rate']:.3f} +- {row['std']:.3f} over {len(args.seeds)} seed(s)")
+    print(f"overall success {summary['overall']['success_rate']:.3f}; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

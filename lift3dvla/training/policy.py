@@ -1,0 +1,200 @@
+"""Stage 2, single task: Lift3D-VLA-dagger, a frozen stage-1 encoder with LoRA and an MLP head."""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from lightning.pytorch import LightningModule
+from torch import nn
+
+from lift3dvla.data.normalize import Normalizer
+from lift3dvla.models import LiftedPointEncoder, MLPActionHead, PointNetEncoder
+from lift3dvla.models.encoder import Trainable
+
+Observation = Literal["points", "rgb"]
+
+
+class PolicyMixin:
+    """The policy contract every evaluator uses (LeRobot / diffusion_policy style):
+    ``reset()``, ``act(observation) -> action``, ``predict_action_chunk(batch)``, ``compute_loss(batch)``.
+
+    ``act`` takes the env wrapper's observation dict (numpy, unbatched), plans a chunk of actions
+    and executes its first ``execute_steps`` before planning again. Inputs are never mutated.
+    """
+
+    execute_steps: int
+    _queue: deque
+
+    def reset(self) -> None:
+        self._queue = deque()
+
+    @torch.no_grad()
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        if not getattr(self, "_queue", None):
+            self.eval()
+            chunk = self.predict_action_chunk(observation_batch(observation, self.device))[0, : self.execute_steps]  # E A
+            self._queue = deque(chunk.float().cpu().numpy())
+        return self._queue.popleft()
+
+
+def env_settings(store_attrs: dict) -> dict:
+    """The env settings a store was collected with (camera, image size, point count, crop box)."""
+    return {
+        "camera": store_attrs["camera"]["name"],
+        "image_size": int(store_attrs["camera"]["image_size"]),
+        "num_points": int(store_attrs["num_points"]),
+        "crop_min": tuple(store_attrs["crop_box"]["min"]),
+        "crop_max": tuple(store_attrs["crop_box"]["max"]),
+    }
+
+
+def observation_batch(observation: dict, device: torch.device | str = "cpu") -> dict:
+    """The env wrapper's observation dict -> a batch of one, as the datasets give it (images
+    (H, W, 3) uint8 -> (1, 3, H, W) float in [0, 1]; arrays -> float tensors; text -> a list)."""
+    batch = {}
+    for key, value in observation.items():
+        if isinstance(value, str):
+            batch[key] = [value]
+        elif key == "rgb":
+            batch[key] = torch.as_tensor(value, device=device).permute(2, 0, 1)[None].float().div_(255.0)
+        else:
+            batch[key] = torch.as_tensor(np.asarray(value), device=device)[None]
+    return batch
+
+
+def _check_execute_steps(execute_steps: int, horizon: int) -> None:
+    if not 1 <= execute_steps <= horizon:
+        raise ValueError(f"execute_steps must be in [1, horizon={horizon}], got {execute_steps}")
+
+
+class SingleTaskPolicy(PolicyMixin, LightningModule):
+    """Pooled encoder feature + normalised state -> BatchNorm MLP -> a chunk of ``horizon`` actions.
+
+    Args:
+        encoder_path: a stage-1 encoder export (``encoder.pt``) or GC-MAE checkpoint. It is loaded
+            frozen with LoRA of rank ``lora_rank`` (paper: 2) and ``encoder_trainable`` ("lora").
+        encoder: used when ``encoder_path`` is None: a fresh LiftedPointEncoder (the no-pretraining
+            ablation; set its ``trainable``), a PointNetEncoder (the paper's PointNet row), or the
+            lifted encoder's image path with ``observation: rgb`` (the RGB baseline).
+        observation: "points" (point cloud + camera pose) or "rgb" (camera image).
+        state_dim, action_dim: taken from the data module at setup when None (4 and 4 in MetaWorld;
+            7 or 14 work alike).
+        horizon, execute_steps: actions predicted per plan, and executed before planning again.
+        lr: Adam, constant (paper: 1e-3). hidden_dim, num_layers: the MLP head (paper: 3 x 256).
+        trained_tasks, env: the training tasks and the observation settings of their stores (camera, image
+            size, point count, crop box); recorded at fit time so rollouts reproduce them.
+    """
+
+    def __init__(
+        self,
+        encoder_path: str | None = None,
+        encoder: LiftedPointEncoder | PointNetEncoder | None = None,
+        observation: Observation = "points",
+        lora_rank: int = 2,
+        encoder_trainable: Trainable = "lora",
+        state_dim: int | None = None,
+        action_dim: int | None = None,
+        horizon: int = 1,
+        execute_steps: int = 1,
+        hidden_dim: int = 256,
+        num_layers: int = 3,
+        lr: float = 1e-3,
+        trained_tasks: list[str] | None = None,
+        env: dict | None = None,
+    ) -> None:
+        super().__init__()
+        if observation not in ("points", "rgb"):
+            raise ValueError(f"observation must be 'points' or 'rgb', got {observation!r}")
+        _check_execute_steps(execute_steps, horizon)
+        self.save_hyperparameters()
+        if encoder_path is not None:
+            encoder = LiftedPointEncoder.load(encoder_path, trainable=encoder_trainable, lora_rank=lora_rank or None)
+        elif encoder is None:
+            encoder = PointNetEncoder() if observation == "points" else None
+        if encoder is None:
+            raise ValueError("observation='rgb' needs `encoder`: a LiftedPointEncoder with image_path=True")
+        if observation == "rgb" and not isinstance(encoder, LiftedPointEncoder):
+            raise ValueError("observation='rgb' needs a LiftedPointEncoder (its ViT encodes the images)")
+        self.encoder = encoder
+        self.execute_steps = execute_steps
+        self.head: nn.Module | None = None
+        if state_dim is not None and action_dim is not None:
+            self._build_head(state_dim, action_dim)
+        self.reset()
+
+    def _build_head(self, state_dim: int, action_dim: int) -> None:
+        h = self.hparams
+        self.state_normalizer = Normalizer(state_dim)
+        self.action_normalizer = Normalizer(action_dim)
+        self.head = MLPActionHead(self.encoder.embed_dim + state_dim, action_dim, h.horizon, h.hidden_dim, h.num_layers)
+
+    def setup(self, stage: str) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if datamodule is None or getattr(datamodule, "action_normalizer", None) is None:
+            if self.head is None:
+                raise ValueError("state_dim and action_dim are unknown: give them, or train with an ActionChunkDataModule")
+            return
+        datamodule.setup(stage)
+        state_dim, action_dim = datamodule.state_normalizer.dim, datamodule.action_normalizer.dim
+        if self.head is None:
+            self._build_head(state_dim, action_dim)
+            self.hparams.update(state_dim=state_dim, action_dim=action_dim)
+        elif (self.hparams.state_dim, self.hparams.action_dim) != (state_dim, action_dim):
+            raise ValueError(
+                f"the data has state_dim={state_dim}, action_dim={action_dim} but the policy was built for "
+                f"state_dim={self.hparams.state_dim}, action_dim={self.hparams.action_dim}"
+            )
+        if datamodule.horizon < self.hparams.horizon:
+            raise ValueError(f"data horizon={datamodule.horizon} is shorter than the policy horizon={self.hparams.horizon}")
+        if stage == "fit":  # normalisation statistics and observation settings travel with the checkpoint
+            self.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
+            self.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
+            self.hparams.update(env=env_settings(datamodule.stores[0].attrs), trained_tasks=list(datamodule.tasks))
+
+    def env_kwargs(self) -> dict:
+        """MetaWorldPointCloudEnv settings that reproduce the training observations."""
+        if not self.hparams.get("env"):
+            raise ValueError("this policy was never fitted on demonstration stores: its observation settings are unknown")
+        return {**self.hparams.env, "rgb": self.hparams.observation == "rgb"}
+
+    def features(self, batch: dict) -> torch.Tensor:
+        """(B, F + S): the pooled observation feature and the normalised state."""
+        if self.hparams.observation == "rgb":
+            pooled = self.encoder.forward_image(self.encoder.normalize_images(batch["rgb"])).pooled
+        else:
+            pooled = self.encoder(batch["point_cloud"].float(), batch["camera_to_world"].float()).pooled
+        return torch.cat([pooled, self.state_normalizer(batch["state"].float())], dim=-1)
+
+    def predict_action_chunk(self, batch: dict) -> torch.Tensor:
+        """(B, H, A) actions in the environment's units."""
+        return self.action_normalizer.unnormalize(self.head(self.features(batch)))
+
+    def compute_loss(self, batch: dict) -> torch.Tensor:
+        """MSE on normalised actions over the valid steps of each chunk."""
+        horizon = self.hparams.horizon
+        pred = self.head(self.features(batch))  # B H A
+        target = self.action_normalizer(batch["action"][:, :horizon].float())
+        mask = batch["action_mask"][:, :horizon].unsqueeze(-1).to(pred)
+        return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        loss = self.compute_loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["state"]))
+        return loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self.log("val/loss", self.compute_loss(batch), batch_size=len(batch["state"]), sync_dist=True)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # Evaluators rebuild any policy from its checkpoint alone (lift3dvla.evaluation.load_policy),
+        # without the stage-1 file it was built from.
+        checkpoint["policy_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
+        checkpoint["encoder_class"] = f"{type(self.encoder).__module__}.{type(self.encoder).__qualname__}"
+        checkpoint["encoder_config"] = dict(self.encoder.config)

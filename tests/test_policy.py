@@ -1,0 +1,173 @@
+"""Single-task policy, rollouts in real MetaWorld, the eval CLI and MetaWorld's own harness."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lightning.pytorch import Trainer
+from lightning.pytorch.loggers import TensorBoardLogger
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from lift3dvla.callbacks import RolloutEvaluation
+from lift3dvla.data import ActionChunkDataModule, DemoStore
+from lift3dvla.data.store import store_path
+from lift3dvla.envs import MetaWorldPointCloudEnv, make_vector_env
+from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
+from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
+from lift3dvla.training import SingleTaskPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def datamodule(store_dir, **kwargs) -> ActionChunkDataModule:
+    return ActionChunkDataModule(str(store_dir), "reach", **{"batch_size": 32, "num_points": 64, "horizon": 2, "val_episodes": 0.0, **kwargs})
+
+
+@pytest.fixture(scope="module")
+def trained(small_store_dir, tmp_path_factory):
+    """A PointNet + state policy overfit on the small store's reach demonstrations."""
+    torch.manual_seed(0)
+    out = tmp_path_factory.mktemp("policy")
+    policy = SingleTaskPolicy(horizon=2, execute_steps=1, lr=3e-3)
+    trainer = Trainer(accelerator="cpu", max_steps=400, logger=False, enable_checkpointing=False,
+                      enable_progress_bar=False, enable_model_summary=False, default_root_dir=out)
+    trainer.fit(policy, datamodule=datamodule(small_store_dir))
+    path = out / "policy.ckpt"
+    trainer.save_checkpoint(path)
+    return policy.eval(), path
+
+
+def demo_seeds(store_dir) -> list[int]:
+    return [int(s) for s in DemoStore.open(store_path(store_dir, "reach")).episode_seeds]
+
+
+def test_overfit_policy_solves_its_demonstrations(trained, small_store_dir):
+    policy, _ = trained
+    env = MetaWorldPointCloudEnv("reach", **policy.env_kwargs())
+    results = [run_episode(policy, env, "reach", seed, max_steps=150) for seed in demo_seeds(small_store_dir)]
+    env.close()
+    assert sum(r.success for r in results) >= 1, [(r.success, r.steps) for r in results]
+
+
+def test_checkpoint_reloads_and_acts_identically(trained):
+    policy, path = trained
+    reloaded = load_policy(path)
+    env = MetaWorldPointCloudEnv("reach", **policy.env_kwargs())
+    obs, _ = env.reset(seed=123)
+    policy.reset(), reloaded.reset()
+    for _ in range(3):
+        a, b = policy.act(obs), reloaded.act(obs)
+        np.testing.assert_array_equal(a, b)
+        obs, *_ = env.step(a)
+    env.close()
+    torch.testing.assert_close(reloaded.action_normalizer.low, policy.action_normalizer.low)
+
+
+def test_rollouts_are_deterministic_and_summaries_match_episodes(trained):
+    _, path = trained
+    first = evaluate(str(path), ["reach"], [0, 1], 2, workers=0, max_steps=30, progress=False)
+    second = evaluate(str(path), ["reach"], [0, 1], 2, workers=0, max_steps=30, progress=False)
+    assert not any(r.error for r in first)
+    assert [r.to_json() for r in first] == [r.to_json() for r in second]
+    summary = summarize(first, [0, 1], 2)
+    rates = summary["per_task"]["reach"]["success_rate_per_seed"]
+    assert rates["0"] == np.mean([r.success for r in first[:2]]) and rates["1"] == np.mean([r.success for r in first[2:]])
+
+
+def test_a_failing_rollout_is_reported_and_the_rest_go_on(trained):
+    _, path = trained
+    results = evaluate(str(path), ["no-such-task", "reach"], [0], 1, workers=1, max_steps=5, progress=False)
+    bad, good = results
+    assert (bad.task, bad.success) == ("no-such-task", False) and "no-such-task" in bad.error
+    assert good.task == "reach" and good.error is None and good.steps > 0
+
+
+def test_eval_cli_writes_the_documented_json(trained, tmp_path):
+    _, path = trained
+    out = tmp_path / "eval.json"
+    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(path), "--tasks", "reach", "--episodes", "2",
+           "--seeds", "0,1", "--workers", "1", "--max-steps", "20", "--out", str(out), "--video-dir", str(tmp_path / "videos"), "--no-progress"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert {"per_episode", "per_task", "overall", "checkpoint", "config", "versions"} <= set(report)
+    episodes = report["per_episode"]
+    assert len(episodes) == 4
+    assert {"task", "seed", "success", "first_success_step", "episode_return"} <= set(episodes[0])
+    row = report["per_task"]["reach"]
+    by_seed = [np.mean([e["success"] for e in episodes[:2]]), np.mean([e["success"] for e in episodes[2:]])]
+    assert list(row["success_rate_per_seed"].values()) == by_seed
+    assert row["success_rate"] == pytest.approx(np.mean(by_seed)) and row["std"] == pytest.approx(np.std(by_seed))
+    assert report["overall"]["success_rate"] == pytest.approx(row["success_rate"])
+    assert list((tmp_path / "videos").glob("reach-*.gif"))
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--tasks", "no-such-task"], "valid"),
+        (["--seeds", "a,b"], "--seeds"),
+    ],
+)
+def test_eval_cli_rejects_bad_input_before_rollouts(trained, tmp_path, args, message):
+    _, path = trained
+    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(path), "--out", str(tmp_path / "e.json"), *args]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and message in result.stderr, result.stderr[-2000:]
+    assert not (tmp_path / "e.json").exists()
+
+
+def test_eval_cli_refuses_a_checkpoint_that_is_not_a_policy(tmp_path):
+    fake = tmp_path / "gcmae.ckpt"
+    torch.save({"state_dict": {}, "encoder_export": {}}, fake)
+    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(fake), "--tasks", "reach", "--out", str(tmp_path / "e.json")]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and "not a lift3dvla policy checkpoint" in result.stderr
+
+
+def test_policy_rejects_bad_settings(small_store_dir, tmp_path):
+    with pytest.raises(ValueError, match="execute_steps"):
+        SingleTaskPolicy(horizon=2, execute_steps=3)
+    policy = SingleTaskPolicy(state_dim=7, action_dim=7)
+    trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
+    with pytest.raises(ValueError, match="action_dim=4"):
+        trainer.fit(policy, datamodule=datamodule(small_store_dir))
+
+
+def test_seven_dof_actions_work_by_configuration():
+    policy = SingleTaskPolicy(state_dim=7, action_dim=7, horizon=4, execute_steps=2)
+    batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 7)}
+    policy.state_normalizer.fit(torch.rand(10, 7)), policy.action_normalizer.fit(torch.rand(10, 7))
+    assert policy.predict_action_chunk(batch).shape == (3, 4, 7)
+
+
+def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):
+    policy = SingleTaskPolicy(horizon=2)
+    callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=10, workers=1, run_at_fit_end=False)
+    trainer = Trainer(accelerator="cpu", max_epochs=1, limit_train_batches=2, logger=TensorBoardLogger(tmp_path, name="tb"),
+                      enable_checkpointing=False, enable_progress_bar=False, callbacks=[callback])
+    trainer.fit(policy, datamodule=datamodule(small_store_dir))
+    events = EventAccumulator(str(tmp_path / "tb/version_0")).Reload()
+    scalars = events.Tags()["scalars"]
+    assert {"rollout/success_mean", "rollout/success/reach", "rollout/best_success_mean"} <= set(scalars)
+    assert "rollout/video/reach" in events.Tags()["images"]
+    assert callback.best_epoch == 0
+
+
+def test_metaworld_harness_scores_our_policy(trained):
+    from metaworld.evaluation import evaluation
+
+    policy, _ = trained
+    envs = make_vector_env(["reach"], envs_per_task=2, max_steps=15, **{k: v for k, v in policy.env_kwargs().items()})
+    mean_success, mean_return, per_task, returns = evaluation(MetaWorldAgent(policy), envs, num_episodes=2)
+    envs.close()
+    assert set(per_task) == {"reach-v3"} and 0.0 <= mean_success <= 1.0  # MetaWorld's own task names
+    assert len(returns["reach-v3"]) == 2

@@ -134,6 +134,13 @@ class LiftedPointEncoder(nn.Module):
         tokens, centers, _ = self.tokenizer(self.normalize_points(points))
         return self.encode_tokens(tokens, self.lifted_positions(centers, camera_to_world))
 
+    def normalize_images(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> the backbone's input normalisation (its pretrained mean / std)."""
+        cfg = self.vit.pretrained_cfg or {}
+        mean = images.new_tensor(cfg.get("mean", (0.5, 0.5, 0.5))).view(1, 3, 1, 1)
+        std = images.new_tensor(cfg.get("std", (0.5, 0.5, 0.5))).view(1, 3, 1, 1)
+        return (images - mean) / std
+
     def forward_image(self, images: torch.Tensor) -> EncoderOutput:
         """images: (B, 3, H, W) normalised for the backbone -> tokens (B, h*w, D), pooled (B, D)."""
         x = self.vit.forward_features(images)
@@ -145,6 +152,16 @@ class LiftedPointEncoder(nn.Module):
 
     def save_export(self, path: str | Path) -> None:
         torch.save(self.export(), path)
+
+    @classmethod
+    def from_config(cls, config: dict) -> "LiftedPointEncoder":
+        """The architecture ``config`` describes, with LoRA and trainable set as recorded, ready for its
+        weights: nothing is read from ``pretrained_path`` (the weights come from an export or checkpoint)."""
+        encoder = cls(**{**config, "pretrained_path": None, "trainable": "all"})
+        encoder.fixed_grid = config.get("pretrained_path") is None
+        encoder.config["pretrained_path"] = config.get("pretrained_path")
+        encoder.set_trainable(config.get("trainable", "all"))
+        return encoder
 
     @classmethod
     def load(
@@ -167,19 +184,15 @@ class LiftedPointEncoder(nn.Module):
             raise ValueError(
                 f"{path} is not a lift3dvla encoder export or GC-MAE checkpoint (expected format {EXPORT_FORMAT!r})"
             )
-        # The weights come from the export, not from the original pretrained file (which may be elsewhere).
-        config = {**blob["config"], "pretrained_path": None, "trainable": "all"}
-        encoder = cls(**config)
+        encoder = cls.from_config(blob["config"])
         try:
             encoder.load_state_dict(blob["state_dict"])
         except RuntimeError as err:
             raise ValueError(f"{path}: weights do not match their own config: {str(err).splitlines()[0]}") from err
-        encoder.config.update(pretrained_path=blob["config"].get("pretrained_path"))
-        encoder.fixed_grid = encoder.config["pretrained_path"] is None
         if lora_rank:
             if encoder.config["lora_rank"]:
                 raise ValueError(f"{path} already has LoRA (rank {encoder.config['lora_rank']}); leave lora_rank unset")
             add_lora(encoder.vit, lora_rank, lora_alpha, lora_dropout)
             encoder.config.update(lora_rank=lora_rank, lora_alpha=lora_alpha, lora_dropout=lora_dropout)
-        encoder.set_trainable(trainable or blob["config"]["trainable"])
+        encoder.set_trainable(trainable or encoder.trainable)
         return encoder

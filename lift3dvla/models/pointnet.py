@@ -39,3 +39,7 @@ class PointNetEncoder(nn.Module):
     def forward(self, points: torch.Tensor, camera_to_world: torch.Tensor | None = None) -> EncoderOutput:
         features = self.point_mlp(self.workspace(points))  # B N C
         return EncoderOutput(features, self.proj(features.max(dim=1).values))
+
+    @classmethod
+    def from_config(cls, config: dict) -> "PointNetEncoder":
+        return cls(**config)

@@ -107,11 +107,8 @@ def main(argv: list[str]) -> int:
         bars.close()
     print(f"\ncollected into {config.out}:")
     for r in reports:
-        rate = r.frames / r.seconds if r.seconds else 0.0
-        print(
-            f"  {r.task:<28} {r.kept}/{r.requested} episodes, {r.rejected} rejected of {r.attempts} attempts, "
-            f"{r.frames} frames in {r.seconds:.0f} s ({rate:.0f} frames/s)"
-        )
+        run = f"{r.frames} frames in {r.seconds:.0f} s ({r.frames / r.seconds:.0f} frames/s)" if r.frames else "nothing new to record"
+        print(f"  {r.task:<28} {r.kept}/{r.requested} episodes, {r.rejected} rejected of {r.attempts} attempts, {run}")
     short = [r for r in reports if r.short_by]
     for r in short:
         print(f"  SHORT: {r.task} has {r.kept} of {r.requested} episodes ({r.short_by} missing); {'; '.join(r.notes)}", file=sys.stderr)

@@ -1,0 +1,204 @@
+"""LightningDataModules over one or several task stores (multi-task mixing), split by episode.
+
+``GeometryDataModule`` feeds GC-MAE pretraining with frame pairs, ``ActionChunkDataModule`` the
+policies with observation / action-chunk items and the normalisers fitted on its training split.
+Constructor arguments are type-hinted for LightningCLI.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import torch
+from lightning.pytorch import LightningDataModule
+from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
+
+from lift3dvla.data.datasets import ActionChunkDataset, GeometryPairDataset
+from lift3dvla.data.normalize import Normalizer
+from lift3dvla.data.store import DemoStore, store_path
+from lift3dvla.envs.tasks import resolve_tasks
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int, task: str) -> tuple[list[int], list[int]]:
+    """Seeded split of episode indices into (train, val). With val_fraction > 0 and at least two
+    episodes, validation gets at least one and training keeps at least one. The task name enters the
+    seed so each task's split stays the same whichever other tasks are loaded."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_episodes must be a fraction in [0, 1), got {val_fraction}")
+    order = np.random.default_rng([seed, zlib.crc32(task.encode())]).permutation(num_episodes)
+    n_val = round(num_episodes * val_fraction)
+    if val_fraction > 0 and num_episodes >= 2:
+        n_val = min(max(n_val, 1), num_episodes - 1)
+    return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+class _DemoDataModule(LightningDataModule):
+    """Opening, checking and splitting the stores; the loaders. Subclasses build the datasets."""
+
+    def __init__(
+        self,
+        data_dir: str,
+        tasks: list[str] | str,
+        batch_size: int,
+        num_workers: int = 0,
+        val_episodes: float = 0.1,
+        seed: int = 0,
+        max_episodes: int | None = None,
+        num_points: int = 1024,
+        action_dim: int | None = None,
+    ) -> None:
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if max_episodes is not None and max_episodes < 1:
+            raise ValueError(f"max_episodes must be >= 1 or None, got {max_episodes}")
+        self.data_dir, self.tasks = data_dir, resolve_tasks(tasks)
+        self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
+        self.val_episodes, self.max_episodes = val_episodes, max_episodes
+        self.num_points, self.action_dim = num_points, action_dim
+        split_episodes(2, val_episodes, seed, "check")  # reject a bad fraction now, not at setup
+        self.stores: list[DemoStore] = []
+        self.train_dataset: Dataset | None = None
+        self.val_dataset: Dataset | None = None
+
+    def _open_stores(self) -> tuple[list[list[int]], list[list[int]]]:
+        """Open every task's store, check it against the config, split its episodes."""
+        self.stores = [DemoStore.open(store_path(self.data_dir, task)) for task in self.tasks]
+        train, val = [], []
+        for task, store in zip(self.tasks, self.stores):
+            layout = store.layout
+            if layout.num_points != self.num_points:
+                raise ValueError(f"num_points={self.num_points} but {store.path} holds clouds of {layout.num_points} points")
+            if self.action_dim is not None and layout.action_dim != self.action_dim:
+                raise ValueError(f"action_dim={self.action_dim} but {store.path} holds {layout.action_dim}-D actions")
+            count = min(store.num_episodes, self.max_episodes or store.num_episodes)
+            t, v = split_episodes(count, self.val_episodes, self.seed, task)
+            train.append(t)
+            val.append(v)
+        return train, val
+
+    def _loader(self, dataset: Dataset, train: bool) -> DataLoader:
+        generator = torch.Generator().manual_seed(self.seed)
+        sampler = self._train_sampler(dataset, generator) if train else None
+        return DataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=train and sampler is None,
+            sampler=sampler,
+            generator=generator,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+            drop_last=train and len(dataset) >= self.batch_size,
+        )
+
+    def _train_sampler(self, dataset: Dataset, generator: torch.Generator) -> WeightedRandomSampler | None:
+        return None
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_dataset, train=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        # No validation episodes (val_episodes=0, or one-episode stores): Lightning skips validation.
+        return self._loader(self.val_dataset, train=False) if len(self.val_dataset) else []
+
+
+class GeometryDataModule(_DemoDataModule):
+    """(P_t, P_{t+frame_gap}) pairs for GC-MAE (METHOD.md "GC-MAE (stage 1)")."""
+
+    def __init__(
+        self,
+        data_dir: str,
+        tasks: list[str] | str,
+        batch_size: int = 32,
+        num_workers: int = 0,
+        val_episodes: float = 0.1,
+        seed: int = 0,
+        max_episodes: int | None = None,
+        frame_gap: int = 1,
+        num_points: int = 1024,
+    ) -> None:
+        super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points)
+        self.frame_gap = frame_gap
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_dataset is not None:
+            return
+        train, val = self._open_stores()
+        self.train_dataset = GeometryPairDataset(self.stores, train, self.frame_gap)
+        self.val_dataset = GeometryPairDataset(self.stores, val, self.frame_gap) if any(val) else []
+
+
+class ActionChunkDataModule(_DemoDataModule):
+    """Observation / action-chunk items for the policies, mixed over tasks, with normalisers.
+
+    ``state_normalizer`` / ``action_normalizer`` are fitted on the training split's frames only and
+    saved in Lightning checkpoints (``state_dict``); ``instructions[i]`` is task i's instruction.
+    ``balance_tasks`` draws training items so that every task is equally likely.
+    """
+
+    def __init__(
+        self,
+        data_dir: str,
+        tasks: list[str] | str,
+        batch_size: int = 32,
+        num_workers: int = 0,
+        val_episodes: float = 0.1,
+        seed: int = 0,
+        max_episodes: int | None = None,
+        horizon: int = 4,
+        rgb: bool = False,
+        num_points: int = 1024,
+        action_dim: int | None = None,
+        balance_tasks: bool = False,
+    ) -> None:
+        super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points, action_dim)
+        self.horizon, self.rgb, self.balance_tasks = horizon, rgb, balance_tasks
+        self.state_normalizer: Normalizer | None = None
+        self.action_normalizer: Normalizer | None = None
+        self.instructions: list[str] = []
+        self._restored: dict[str, torch.Tensor] | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_dataset is not None:
+            return
+        train, val = self._open_stores()
+        self.train_dataset = ActionChunkDataset(self.stores, train, self.horizon, self.rgb)
+        self.val_dataset = ActionChunkDataset(self.stores, val, self.horizon, self.rgb) if any(val) else []
+        self.instructions = self.train_dataset.instructions
+        self._fit_normalizers()
+
+    def _fit_normalizers(self) -> None:
+        data = self.train_dataset
+        frames = [data.frames[data.store_index == s] for s in range(len(self.stores))]
+        states = torch.cat([values[f] for values, f in zip(data.states, frames)])
+        actions = torch.cat([values[f] for values, f in zip(data.actions, frames)])
+        self.state_normalizer = Normalizer(states.shape[1]).fit(states)
+        self.action_normalizer = Normalizer(actions.shape[1]).fit(actions)
+        if self._restored is not None:  # a checkpoint's statistics win over refitting
+            self.load_state_dict(self._restored)
+
+    def _train_sampler(self, dataset: Dataset, generator: torch.Generator) -> WeightedRandomSampler | None:
+        if not self.balance_tasks:
+            return None
+        per_store = dataset.frames_per_store()
+        weights = torch.from_numpy(1.0 / per_store[dataset.store_index])
+        return WeightedRandomSampler(weights, num_samples=len(dataset), replacement=True, generator=generator)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        if self.state_normalizer is None:
+            return {}
+        return {
+            **{f"state_normalizer.{k}": v for k, v in self.state_normalizer.state_dict().items()},
+            **{f"action_normalizer.{k}": v for k, v in self.action_normalizer.state_dict().items()},
+        }
+
+    def load_state_dict(self, state_dict: dict[str, torch.Tensor]) -> None:
+        if not state_dict:
+            return
+        if self.state_normalizer is None:  # before setup: applied once the stores are open
+            self._restored = dict(state_dict)
+            return
+        for name in ("state_normalizer", "action_normalizer"):
+            part = {k.split(".", 1)[1]: v for k, v in state_dict.items() if k.startswith(name + ".")}
+            getattr(self, name).load_state_dict(part)

@@ -1,0 +1,118 @@
+"""Torch datasets over demonstration stores; each reads only the frames an item needs.
+
+Both take ``stores`` (one per task) and ``episodes`` (per store, the episode indices to use: the
+train or validation split), so frames of one episode never fall in two splits. States and actions
+are returned raw: the policy owns the normalisers (``lift3dvla.data.normalize``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from lift3dvla.data.store import DemoStore
+
+
+def _episode_frames(store: DemoStore, episodes, last_offset: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frames t of the given episodes with t + last_offset still in the episode, and each one's
+    episode end. -> (frames (F,), ends (F,)) int64."""
+    frames, ends = [], []
+    for episode in episodes:
+        span = store.episode_slice(int(episode))
+        t = np.arange(span.start, span.stop - last_offset, dtype=np.int64)
+        frames.append(t)
+        ends.append(np.full_like(t, span.stop))
+    empty = np.zeros(0, dtype=np.int64)
+    return (np.concatenate(frames), np.concatenate(ends)) if frames else (empty, empty)
+
+
+class _MultiStoreDataset(Dataset):
+    """Flat index over (store, frame) pairs of several stores."""
+
+    def __init__(self, stores: list[DemoStore], episodes: list, last_offset: int = 0) -> None:
+        if len(stores) != len(episodes):
+            raise ValueError(f"need one episode list per store, got {len(stores)} stores and {len(episodes)} lists")
+        self.stores = stores
+        parts = [_episode_frames(store, eps, last_offset) for store, eps in zip(stores, episodes)]
+        self.store_index = np.concatenate([np.full(len(f), i, dtype=np.int64) for i, (f, _) in enumerate(parts)])
+        self.frames = np.concatenate([f for f, _ in parts])
+        self.episode_ends = np.concatenate([e for _, e in parts])
+        self._poses = [torch.tensor(store.attrs["camera"]["camera_to_world"], dtype=torch.float32) for store in stores]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def frames_per_store(self) -> np.ndarray:
+        """(num_stores,) items drawn from each store."""
+        return np.bincount(self.store_index, minlength=len(self.stores))
+
+    def _locate(self, index: int) -> tuple[DemoStore, int, int, int]:
+        s = int(self.store_index[index])
+        return self.stores[s], s, int(self.frames[index]), int(self.episode_ends[index])
+
+
+class GeometryPairDataset(_MultiStoreDataset):
+    """(P_t, P_{t+d}) pairs within an episode, for GC-MAE's static and dynamic branches.
+
+    Item: points (N, 3), next_points (N, 3) float32 world frame, camera_to_world (4, 4), task (int,
+    the store's position in ``stores``).
+    """
+
+    def __init__(self, stores: list[DemoStore], episodes: list, frame_gap: int = 1) -> None:
+        if frame_gap < 1:
+            raise ValueError(f"frame_gap must be >= 1, got {frame_gap}")
+        super().__init__(stores, episodes, last_offset=frame_gap)
+        if len(self) == 0:
+            longest = max((int(s.episode_lengths()[list(e)].max()) for s, e in zip(stores, episodes) if len(e)), default=0)
+            raise ValueError(f"frame_gap={frame_gap} leaves no frame pair: the longest selected episode has {longest} frames")
+        self.frame_gap = frame_gap
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:
+        store, s, t, _ = self._locate(index)
+        pair = store.read("point_cloud", slice(t, t + self.frame_gap + 1, self.frame_gap))  # 2 N 3
+        return {
+            "points": torch.from_numpy(pair[0]),
+            "next_points": torch.from_numpy(pair[1]),
+            "camera_to_world": self._poses[s],
+            "task": s,
+        }
+
+
+class ActionChunkDataset(_MultiStoreDataset):
+    """Observation at frame t with the action chunk a_t .. a_{t+H-1} (METHOD.md "Observation, action").
+
+    Item: point_cloud (N, 3), state (S,), action (H, A), action_mask (H,) bool (False past the episode
+    end, where the last action is repeated), instruction (str), task (int), camera_to_world (4, 4),
+    and rgb (3, H_img, W_img) float in [0, 1] when ``rgb``.
+    """
+
+    def __init__(self, stores: list[DemoStore], episodes: list, horizon: int = 4, rgb: bool = False) -> None:
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        without = [str(store.path) for store in stores if rgb and "rgb" not in store.array_names]
+        if without:
+            raise ValueError(f"rgb=True but these stores hold no images (collected with --no-rgb): {', '.join(without)}")
+        super().__init__(stores, episodes)
+        self.horizon, self.rgb = horizon, rgb
+        # States and actions are a few floats a frame: read each store's once, clouds and images lazily.
+        self.states = [torch.from_numpy(store.read("state", slice(None))) for store in stores]
+        self.actions = [torch.from_numpy(store.read("action", slice(None))) for store in stores]
+        self.instructions = [store.attrs["instruction"] for store in stores]
+
+    def __getitem__(self, index: int) -> dict:
+        store, s, t, end = self._locate(index)
+        steps = torch.arange(t, t + self.horizon)
+        mask = steps < end
+        item = {
+            "point_cloud": torch.from_numpy(store.read("point_cloud", t)),
+            "state": self.states[s][t],
+            "action": self.actions[s][steps.clamp_max(end - 1)],  # H A, the last action repeated
+            "action_mask": mask,
+            "instruction": self.instructions[s],
+            "task": s,
+            "camera_to_world": self._poses[s],
+        }
+        if self.rgb:
+            item["rgb"] = torch.from_numpy(store.read("rgb", t)).permute(2, 0, 1).float().div_(255.0)
+        return item

@@ -1,0 +1,122 @@
+"""Workspace point clouds from a camera: crop to a world-frame box, then farthest point sampling.
+
+METHOD.md "Point clouds from depth": crop in world coordinates, FPS to a fixed count, repeat points
+when too few survive the crop (the count is kept so stores can say so), and an empty crop is an error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import fpsample
+import numpy as np
+import torch
+
+from lift3dvla.geometry import crop_mask, resample_indices
+from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
+
+# The crop box (world frame, metres) of the environments, the collector and the CLI: MetaWorld's
+# table-top workspace without the table plane, the same box the encoders normalise by.
+DEFAULT_CROP_BOX = METAWORLD_WORKSPACE
+
+# QuickFPS bucket-tree height: 2**5 points per leaf suits clouds of a few thousand points.
+_KD_HEIGHT = 5
+# Depth slack (metres) of the ray-box prefilter; crop_mask then decides exactly.
+_DEPTH_SLACK = 1e-4
+
+
+class EmptyCropError(ValueError):
+    """The crop box keeps no point of the camera's cloud."""
+
+
+@dataclass
+class CloudSample:
+    """points: (num_points, 3) float32 world frame; colors: (num_points, 3) uint8 or None;
+    source_count: points inside the crop before sampling (< num_points means points were repeated)."""
+
+    points: np.ndarray
+    colors: np.ndarray | None
+    source_count: int
+
+
+def check_crop_box(crop_min, crop_max) -> None:
+    """Raise ValueError unless the box is two xyz triples with min < max on every axis."""
+    crop_mask(torch.zeros(0, 3), crop_min, crop_max)
+
+
+def farthest_point_indices(points: np.ndarray, num_samples: int) -> np.ndarray:
+    """Farthest point sampling of one cloud, starting from point 0. points: (N, 3), N >= num_samples
+    -> (num_samples,) int64 distinct indices.
+
+    The same algorithm as ``lift3dvla.geometry.farthest_point_sample`` (exact FPS; tests check both pick
+    the same points), run by fpsample's QuickFPS: about 1.5 ms for 1024 of 7000 points against 80 ms
+    for the torch loop, which would otherwise cost more than rendering the frame.
+    """
+    n = points.shape[0]
+    if not 1 <= num_samples <= n:
+        raise ValueError(f"num_samples must be in [1, N={n}] (the cloud's point count), got {num_samples}")
+    height = max(1, min(_KD_HEIGHT, int(math.log2(n))))
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    return fpsample.bucket_fps_kdline_sampling(pts, num_samples, h=height, start_idx=0).astype(np.int64)
+
+
+def resample_cloud(inside: np.ndarray, num_points: int, colors: np.ndarray | None, crop_min, crop_max) -> CloudSample:
+    """Bring the points inside the box (N, 3) (and their colours (N, 3)) to ``num_points``: FPS when
+    N >= num_points, every point once then repeats when fewer (``resample_indices``), and
+    EmptyCropError naming the box when N == 0."""
+    n = inside.shape[0]
+    if n == 0:
+        raise EmptyCropError(
+            f"the crop box min={tuple(crop_min)}, max={tuple(crop_max)} (world frame, metres) keeps none of "
+            f"the camera's points; widen it (the default is {DEFAULT_CROP_BOX})"
+        )
+    if n >= num_points:
+        index = farthest_point_indices(inside, num_points)
+    else:
+        index = resample_indices(torch.from_numpy(inside), num_points).numpy()
+    return CloudSample(np.ascontiguousarray(inside[index], dtype=np.float32), None if colors is None else colors[index], n)
+
+
+def sample_cloud(points: np.ndarray, crop_min, crop_max, num_points: int, colors: np.ndarray | None = None) -> CloudSample:
+    """Crop any world-frame points (M, 3) (colours (M, 3) uint8 alongside) to [crop_min, crop_max] and
+    bring them to ``num_points`` (see ``resample_cloud``)."""
+    mask = crop_mask(torch.from_numpy(points), crop_min, crop_max).numpy()
+    return resample_cloud(points[mask], num_points, None if colors is None else colors[mask], crop_min, crop_max)
+
+
+class DepthCrop:
+    """The pixels of a depth image whose world points fall in the crop box, lifting only those.
+
+    A pixel's point is origin + d * ray (its ray scaled to unit depth), and a box is convex, so the
+    point is inside exactly when d lies in that ray's entry-exit interval (the slab method), computed
+    once per camera pose. The interval is widened by 0.1 mm and the survivors checked with
+    ``crop_mask``, so the result equals cropping every lifted pixel, at a fraction of the cost
+    (a 224 x 224 image is 50 k pixels; a few thousand are in the box).
+    """
+
+    def __init__(self, crop_min, crop_max) -> None:
+        check_crop_box(crop_min, crop_max)
+        self.crop_min, self.crop_max = tuple(map(float, crop_min)), tuple(map(float, crop_max))
+        self._rays: np.ndarray | None = None  # the rays the cached intervals belong to
+        self._near = self._far = np.zeros(0, dtype=np.float32)
+
+    def _intervals(self, rays: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if rays is not self._rays:
+            lo, hi = np.float32(self.crop_min) - origin, np.float32(self.crop_max) - origin
+            with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a face: +-inf bounds
+                t_lo, t_hi = lo / rays, hi / rays  # HW 3
+            near = np.fmax.reduce(np.fmin(t_lo, t_hi), axis=1)
+            far = np.fmin.reduce(np.fmax(t_lo, t_hi), axis=1)
+            self._near, self._far, self._rays = near - _DEPTH_SLACK, far + _DEPTH_SLACK, rays
+        return self._near, self._far
+
+    def __call__(self, depth: np.ndarray, rays: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """depth: (H, W); rays: (H*W, 3) world offsets at unit depth; origin: (3,) -> points in the box
+        (M, 3) float32 and their pixel indices (M,) in row-major order."""
+        near, far = self._intervals(rays, origin)
+        d = depth.reshape(-1)
+        pixels = np.flatnonzero((d >= near) & (d <= far))
+        points = d[pixels, None] * rays[pixels] + origin
+        exact = crop_mask(torch.from_numpy(points), self.crop_min, self.crop_max).numpy()
+        return points[exact], pixels[exact]

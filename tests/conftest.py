@@ -1,0 +1,42 @@
+"""Shared fixtures: small real demonstration stores, collected once per test session."""
+
+from __future__ import annotations
+
+import pytest
+
+import lift3dvla.envs  # noqa: F401  (rendering set-up before anything imports MuJoCo)
+from lift3dvla.data.collect import CollectConfig, collect
+from lift3dvla.data.store import DemoStore, store_path
+
+# A fast store: 3 reach episodes of 64-point clouds, no images.
+SMALL = {"tasks": ("reach",), "episodes": 3, "num_points": 64, "rgb": False}
+
+
+def small_config(out, **overrides) -> CollectConfig:
+    """The config of the ``small_store`` fixture, written to ``out`` (tests rerun and extend it)."""
+    return CollectConfig(out=str(out), **{**SMALL, **overrides})
+
+
+@pytest.fixture(scope="session")
+def small_store_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("small")
+    collect(small_config(out))
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_store(small_store_dir) -> DemoStore:
+    return DemoStore.open(store_path(small_store_dir, "reach"))
+
+
+@pytest.fixture(scope="session")
+def rgb_store_dir(tmp_path_factory):
+    """2 button-press episodes at the real sizes: 1024 points, 224x224 RGB, per-point colours."""
+    out = tmp_path_factory.mktemp("rgb")
+    collect(CollectConfig(tasks=("button-press",), episodes=2, out=str(out), rgb=True, point_colors=True))
+    return out
+
+
+@pytest.fixture(scope="session")
+def rgb_store(rgb_store_dir) -> DemoStore:
+    return DemoStore.open(store_path(rgb_store_dir, "button-press"))

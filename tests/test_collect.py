@@ -1,0 +1,283 @@
+"""Collection: the CLI's checks, store contents, resume, kill-safety, corruption detection and repair."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from conftest import small_config
+
+from lift3dvla.cli import main as cli
+from lift3dvla.data.collect import CollectConfig, collect
+from lift3dvla.data.store import (
+    CorruptStoreError,
+    DemoStore,
+    IncompatibleStoreError,
+    IncompleteStoreError,
+    NotAStoreError,
+    StoreError,
+    store_path,
+)
+from lift3dvla.envs import MetaWorldPointCloudEnv
+
+SMALL_FLAGS = ["--tasks", "reach", "--num-points", "64", "--no-rgb", "--no-progress"]
+
+
+def assert_whole(store: DemoStore, episodes: int) -> None:
+    """Exactly ``episodes`` committed, whole episodes: increasing ends, arrays sized to the last end,
+    unique seeds, success inside each episode."""
+    assert store.num_episodes == episodes
+    ends = store.episode_ends
+    assert ends[0] > 0 and np.all(np.diff(ends) > 0)
+    for name in store.array_names:
+        assert store.array(name).shape[0] == ends[-1], name
+    assert len(set(store.episode_seeds.tolist())) == episodes
+    assert np.all(store.success_steps >= 0) and np.all(store.success_steps + 5 == store.episode_lengths())
+
+
+def copy_store(src: Path, dst_dir: Path) -> Path:
+    dst = dst_dir / src.name
+    shutil.copytree(src, dst)
+    return dst
+
+
+# -- bad input, before any work -------------------------------------------------------------------
+
+
+def test_unknown_task_lists_valid_names(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["collect", "--tasks", "reach,open-drawer", "--episodes", "1", "--out", str(tmp_path / "x")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--tasks" in err and "open-drawer" in err and "drawer-open" in err and "paper13" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_zero_episodes_names_the_flag(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli(["collect", "--episodes", "0", "--out", str(tmp_path / "x"), *SMALL_FLAGS])
+    assert "--episodes must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_bad_crop_flags(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "0,0", *SMALL_FLAGS])
+    assert "--crop-min" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "0,0,1", "--crop-max", "1,1,0", *SMALL_FLAGS])
+    assert "--crop-min" in capsys.readouterr().err
+
+
+def test_crop_box_that_removes_every_point(tmp_path, capsys):
+    start = time.perf_counter()
+    code = cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "5,5,5", "--crop-max", "6,6,6", *SMALL_FLAGS])
+    assert code == 2 and time.perf_counter() - start < 30
+    assert "crop box min=(5.0, 5.0, 5.0)" in capsys.readouterr().err
+    assert not store_path(tmp_path, "reach").exists()
+
+
+def test_output_dir_holding_something_else_is_untouched(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    (tmp_path / "other.zarr").mkdir()
+    code = cli(["collect", "--episodes", "1", "--out", str(tmp_path), *SMALL_FLAGS])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "not lift3dvla demonstration stores" in err and "notes.txt" in err and "other.zarr" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "other.zarr"]
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    file_out = tmp_path / "notes.txt"
+    assert cli(["collect", "--episodes", "1", "--out", str(file_out), *SMALL_FLAGS]) == 2
+
+
+def test_store_with_other_settings_is_refused(small_store_dir, tmp_path):
+    copy_store(store_path(small_store_dir, "reach"), tmp_path)
+    with pytest.raises(IncompatibleStoreError, match="num_points: store has 64, asked for 128"):
+        collect(small_config(tmp_path, num_points=128))
+
+
+# -- what a collection writes -----------------------------------------------------------------------
+
+
+def test_store_contents_and_metadata(small_store):
+    assert_whole(small_store, 3)
+    attrs = small_store.attrs
+    assert attrs["task"] == "reach" and attrs["instruction"] == "reach the goal position with the gripper"
+    assert attrs["status"] == "complete" and attrs["num_points"] == 64 and not attrs["rgb"]
+    assert np.array(attrs["camera"]["intrinsics"]).shape == (3, 3) and np.array(attrs["camera"]["camera_to_world"]).shape == (4, 4)
+    assert attrs["crop_box"]["min"] == [-0.5, 0.2, 0.005] and {"metaworld", "mujoco", "zarr", "lift3dvla"} <= set(attrs["versions"])
+    assert attrs["collection"]["command"].startswith("lift3dvla collect --tasks reach --episodes 3")
+    assert small_store.episode_seeds.tolist() == [0, 1, 2]
+    assert small_store.read("point_cloud", slice(None)).shape == (small_store.num_frames, 64, 3)
+    # zarr format 2, the anchors' layout: data/* and meta/episode_ends.
+    root = zarr.open_group(str(small_store.path), mode="r")
+    assert root.metadata.zarr_format == 2
+    assert root["meta/episode_ends"][:].tolist() == small_store.episode_ends.tolist()
+
+
+def test_replaying_an_episode_reproduces_it(small_store):
+    """Same seed -> identical arrays: the stored actions, replayed from the stored seed, give back the
+    stored clouds and states, and success holds over the final 5 frames."""
+    env = MetaWorldPointCloudEnv("reach", num_points=64)
+    span = small_store.episode_slice(1)
+    clouds, states, actions = (small_store.read(name, span) for name in ("point_cloud", "state", "action"))
+    obs, _ = env.reset(seed=int(small_store.episode_seeds[1]))
+    successes = []
+    for t in range(len(actions)):
+        np.testing.assert_array_equal(obs["point_cloud"], clouds[t])
+        np.testing.assert_array_equal(obs["state"], states[t])
+        obs, _, _, _, info = env.step(actions[t])
+        successes.append(info["success"])
+    assert all(successes[-5:]) and int(small_store.success_steps[1]) == len(actions) - 5
+    env.close()
+
+
+def test_same_seed_collects_identical_stores(small_store, tmp_path):
+    collect(small_config(tmp_path, episodes=2))
+    again = DemoStore.open(store_path(tmp_path, "reach"))
+    frames = again.num_frames
+    assert again.episode_ends.tolist() == small_store.episode_ends[:2].tolist()
+    for name in small_store.array_names:
+        np.testing.assert_array_equal(again.read(name, slice(None)), small_store.read(name, slice(0, frames)), err_msg=name)
+
+
+def test_rerun_resumes_and_extends(small_store, small_store_dir, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    copy_store(store_path(small_store_dir, "reach"), out)
+    assert cli(["collect", "--episodes", "3", "--out", str(out), *SMALL_FLAGS]) == 0  # already complete
+    store = DemoStore.open(store_path(out, "reach"))
+    assert store.num_episodes == 3 and store.attrs["attempts"] == 3
+    assert cli(["collect", "--episodes", "4", "--out", str(out), *SMALL_FLAGS]) == 0
+    store = DemoStore.open(store_path(out, "reach"))
+    assert_whole(store, 4)
+    assert store.episode_seeds.tolist() == [0, 1, 2, 3]
+    np.testing.assert_array_equal(store.read("point_cloud", slice(0, small_store.num_frames)), small_store.read("point_cloud", slice(None)))
+
+
+def test_rejections_and_retry_limit(tmp_path, capsys):
+    # Reach cannot succeed within 10 steps: every attempt is rejected until the limit (2 per episode).
+    code = cli(["collect", "--episodes", "2", "--out", str(tmp_path), "--max-steps", "10", "--attempts-per-episode", "2", *SMALL_FLAGS])
+    assert code == 1
+    captured = capsys.readouterr()
+    assert "SHORT: reach has 0 of 2 episodes (2 missing)" in captured.err and "4 attempts" in captured.err
+    store = DemoStore.open(store_path(tmp_path, "reach"))
+    assert store.status == "short" and store.num_episodes == 0 and store.attrs["attempts"] == 4
+
+
+def test_two_workers_write_one_store_each(tmp_path):
+    config = CollectConfig(tasks=("reach", "button-press"), episodes=1, out=str(tmp_path), num_points=64, rgb=False, workers=2)
+    events = []
+    reports = collect(config, progress=lambda *event: events.append(event))
+    assert [r.task for r in reports] == ["reach", "button-press"] and all(r.kept == 1 for r in reports)
+    assert {event[0] for event in events} == {"reach", "button-press"}  # progress from both processes
+    for task in config.tasks:
+        assert_whole(DemoStore.open(store_path(tmp_path, task)), 1)
+
+
+# -- interruption, corruption, repair ----------------------------------------------------------------
+
+
+def _kill_mid_write(command: list[str], path: Path, episodes: int) -> bool:
+    """Run the CLI and SIGKILL it while it writes an episode after the first commit (frames appended,
+    commit pending); failing to catch that moment, once one episode short of done. Returns whether
+    the kill landed mid-write."""
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline, mid_write = time.monotonic() + 240, False
+    while time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.005)
+        try:
+            store = DemoStore.open(path, allow_incomplete=True)
+            appended = json.loads((path / "data" / "rgb" / ".zarray").read_text())["shape"][0]
+        except (StoreError, OSError, ValueError, KeyError):  # not created yet, or caught between two files
+            continue
+        mid_write = store.num_episodes >= 1 and appended > store.num_frames
+        if mid_write or store.num_episodes >= episodes - 1:
+            break
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert DemoStore.open(path, allow_incomplete=True).num_episodes >= 1, process.stderr.read().decode()[-2000:]
+    return mid_write
+
+
+def test_sigkill_mid_write_then_rerun_gives_exactly_n_whole_episodes(small_store, tmp_path):
+    out, episodes = tmp_path / "out", 5
+    # With images an episode's write takes long enough to be caught in the act.
+    flags = [flag for flag in SMALL_FLAGS if flag != "--no-rgb"] + ["--rgb"]
+    command = [sys.executable, "-m", "lift3dvla.cli", "collect", "--episodes", str(episodes), "--out", str(out), *flags]
+    path = store_path(out, "reach")
+    mid_write = _kill_mid_write(command, path, episodes)
+
+    interrupted = DemoStore.open(path, allow_incomplete=True)
+    assert 1 <= interrupted.num_episodes < episodes
+    if mid_write:  # the killed write left frames past the last commit; readers do not see them
+        assert interrupted.array("point_cloud").shape[0] > interrupted.num_frames
+    with pytest.raises(IncompleteStoreError, match="Resume it by rerunning the same command: lift3dvla collect"):
+        DemoStore.open(path)
+
+    rerun = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    store = DemoStore.open(path)
+    assert_whole(store, episodes)
+    assert store.episode_seeds.tolist() == list(range(episodes))
+    # Interrupted and resumed, the store holds what an uninterrupted collection with the seed holds.
+    np.testing.assert_array_equal(store.read("point_cloud", slice(0, small_store.num_frames)), small_store.read("point_cloud", slice(None)))
+
+
+def test_uncommitted_tail_is_invisible_then_truncated(small_store_dir, tmp_path):
+    path = copy_store(store_path(small_store_dir, "reach"), tmp_path)
+    store = DemoStore.open(path, mode="r+")
+    frames = store.num_frames
+    for name in store.array_names:  # a writer killed after appending frames, before its commit
+        array = store.array(name)
+        array.resize((frames + 7, *array.shape[1:]))
+    reader = DemoStore.open(path)
+    assert reader.num_frames == frames and reader.num_episodes == 3
+    writer = DemoStore.open(path, mode="r+")
+    assert all(writer.array(name).shape[0] == frames for name in writer.array_names)
+
+
+def test_truncated_store_is_detected_and_repaired(small_store_dir, tmp_path):
+    path = copy_store(store_path(small_store_dir, "reach"), tmp_path)
+    store = DemoStore.open(path)
+    chunk = store.array("point_cloud").chunks[0]
+    last_chunk = (store.num_frames - 1) // chunk
+    (path / "data" / "point_cloud" / f"{last_chunk}.0.0").unlink()  # e.g. an interrupted copy
+    with pytest.raises(CorruptStoreError, match=r"data/point_cloud holds \d+ whole frames.*--repair"):
+        DemoStore.open(path)
+    with pytest.raises(CorruptStoreError):
+        collect(small_config(tmp_path))  # refuses before any work without --repair
+    assert cli(["collect", "--episodes", "3", "--out", str(tmp_path), "--repair", *SMALL_FLAGS]) == 0
+    assert_whole(DemoStore.open(path), 3)
+
+
+def test_shortened_arrays_and_bad_metadata_are_detected(small_store_dir, tmp_path):
+    path = copy_store(store_path(small_store_dir, "reach"), tmp_path)
+    group = zarr.open_group(str(path), mode="r+")
+    group["data/action"].resize((10, 4))
+    with pytest.raises(CorruptStoreError, match="data/action holds 10 whole frames"):
+        DemoStore.open(path)
+    (path / ".zattrs").write_text('{"format": "lift3dvla-de')  # a half-written attribute file
+    with pytest.raises(CorruptStoreError, match="cannot read the store's metadata"):
+        DemoStore.open(path)
+
+
+def test_other_version_and_foreign_stores(small_store_dir, tmp_path):
+    path = copy_store(store_path(small_store_dir, "reach"), tmp_path)
+    attrs = json.loads((path / ".zattrs").read_text())
+    (path / ".zattrs").write_text(json.dumps({**attrs, "format_version": 99}))
+    with pytest.raises(IncompatibleStoreError, match="format version 99.*re-collect it into a new directory with: lift3dvla collect"):
+        DemoStore.open(path)
+    zarr.open_group(str(tmp_path / "plain.zarr"), mode="w", zarr_format=2)
+    with pytest.raises(NotAStoreError, match="not a lift3dvla demonstration store"):
+        DemoStore.open(tmp_path / "plain.zarr")
+    with pytest.raises(NotAStoreError, match="not a zarr store"):
+        DemoStore.open(tmp_path / "missing.zarr")

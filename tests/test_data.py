@@ -1,0 +1,239 @@
+"""Datasets, splits, normalisation, DataModules and PLY export on real collected stores."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from lift3dvla.data import (
+    ActionChunkDataModule,
+    ActionChunkDataset,
+    DemoStore,
+    GeometryDataModule,
+    GeometryPairDataset,
+    Normalizer,
+    export_ply,
+    split_episodes,
+    store_path,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# -- store reading --------------------------------------------------------------------------------
+
+
+def test_lazy_reads(small_store):
+    everything = small_store.read("point_cloud", slice(None))
+    np.testing.assert_array_equal(small_store.read("point_cloud", 5), everything[5])
+    np.testing.assert_array_equal(small_store.read("point_cloud", np.array([7, 2, 9])), everything[[7, 2, 9]])
+    span = small_store.episode_slice(2)
+    assert span.stop == small_store.num_frames and span.start == small_store.episode_ends[1]
+    assert small_store.episode_lengths().sum() == small_store.num_frames
+    with pytest.raises(IndexError):
+        small_store.episode_slice(3)
+    with pytest.raises(IndexError):
+        small_store.read("state", [small_store.num_frames])
+    with pytest.raises(KeyError, match="no data/rgb"):
+        small_store.array("rgb")
+
+
+# -- action chunks --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("horizon", [1, 4, 7])
+def test_action_chunks_padded_and_masked_at_episode_ends(small_store, horizon):
+    episodes = [0, 2]
+    data = ActionChunkDataset([small_store], [episodes], horizon=horizon)
+    actions = small_store.read("action", slice(None))
+    states = small_store.read("state", slice(None))
+    spans = [small_store.episode_slice(e) for e in episodes]
+    assert len(data) == sum(s.stop - s.start for s in spans)
+    index = 0
+    for span in spans:  # brute force: every frame of every selected episode, in order
+        for t in range(span.start, span.stop):
+            item = data[index]
+            index += 1
+            for k in range(horizon):
+                valid = t + k < span.stop
+                assert bool(item["action_mask"][k]) == valid
+                expected = actions[t + k] if valid else actions[span.stop - 1]
+                np.testing.assert_array_equal(item["action"][k].numpy(), expected)
+            np.testing.assert_array_equal(item["state"].numpy(), states[t])
+    last = data[len(data) - 1]
+    assert last["action_mask"].tolist() == [True] + [False] * (horizon - 1)
+    assert last["instruction"] == "reach the goal position with the gripper" and last["task"] == 0
+    assert last["point_cloud"].shape == (64, 3) and last["camera_to_world"].shape == (4, 4)
+
+
+def test_items_read_only_their_frame(small_store, monkeypatch):
+    data = ActionChunkDataset([small_store], [[1]], horizon=4)
+    calls = []
+    original = DemoStore.read
+    monkeypatch.setattr(DemoStore, "read", lambda self, name, frames: calls.append((name, frames)) or original(self, name, frames))
+    data[3]
+    assert calls == [("point_cloud", small_store.episode_slice(1).start + 3)]
+
+
+def test_rgb_items(rgb_store, small_store):
+    data = ActionChunkDataset([rgb_store], [[0, 1]], rgb=True)
+    item = data[10]
+    assert item["rgb"].shape == (3, 224, 224) and item["rgb"].dtype == torch.float32
+    assert 0.0 <= item["rgb"].min() and item["rgb"].max() <= 1.0 and item["rgb"].std() > 0.05
+    np.testing.assert_allclose(item["rgb"].permute(1, 2, 0).numpy() * 255, rgb_store.read("rgb", 10), atol=1e-3)
+    assert rgb_store.read("point_rgb", 10).shape == (1024, 3)
+    with pytest.raises(ValueError, match="no images"):
+        ActionChunkDataset([small_store], [[0]], rgb=True)
+
+
+# -- geometry pairs -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("gap", [1, 3])
+def test_geometry_pairs_stay_inside_episodes(small_store, gap):
+    data = GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=gap)
+    lengths = small_store.episode_lengths()
+    assert len(data) == sum(max(0, int(n) - gap) for n in lengths)
+    clouds = small_store.read("point_cloud", slice(None))
+    ends = small_store.episode_ends
+    for index in (0, len(data) // 2, len(data) - 1):
+        item = data[index]
+        t = int(data.frames[index])
+        assert np.searchsorted(ends, t, side="right") == np.searchsorted(ends, t + gap, side="right")  # same episode
+        np.testing.assert_array_equal(item["points"].numpy(), clouds[t])
+        np.testing.assert_array_equal(item["next_points"].numpy(), clouds[t + gap])
+        assert item["camera_to_world"].shape == (4, 4) and item["task"] == 0
+
+
+def test_frame_gap_too_large(small_store):
+    longest = int(small_store.episode_lengths().max())
+    with pytest.raises(ValueError, match=f"frame_gap={longest} leaves no frame pair.*{longest} frames"):
+        GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=longest)
+
+
+# -- normalisation --------------------------------------------------------------------------------
+
+
+def test_normalizer_round_trip_and_range():
+    gen = torch.Generator().manual_seed(0)
+    data = torch.randn(200, 5, generator=gen) * torch.tensor([1.0, 10.0, 0.01, 3.0, 1.0]) + 4.0
+    data[:, 4] = 2.5  # a constant dimension
+    normalizer = Normalizer(5).fit(data)
+    y = normalizer.normalize(data)
+    assert torch.allclose(y[:, :4].min(0).values, torch.full((4,), -1.0), atol=1e-6)
+    assert torch.allclose(y[:, :4].max(0).values, torch.full((4,), 1.0), atol=1e-6)
+    assert torch.all(y[:, 4] == 0)
+    assert torch.allclose(normalizer.unnormalize(y), data, rtol=1e-6, atol=1e-6)
+    restored = Normalizer(5)
+    restored.load_state_dict(normalizer.state_dict())
+    assert torch.equal(restored.normalize(data), y)
+    again = Normalizer.from_stats(**normalizer.stats())
+    assert torch.allclose(again.unnormalize(again.normalize(data)), data, rtol=1e-6, atol=1e-6)
+    with pytest.raises(RuntimeError, match="before fit"):
+        Normalizer(3).normalize(torch.zeros(3))
+    with pytest.raises(ValueError, match=r"shape \(N >= 1, 5\)"):
+        Normalizer(5).fit(torch.zeros(4, 3))
+
+
+# -- splits and DataModules -------------------------------------------------------------------------
+
+
+def test_split_by_episode_is_seeded_and_disjoint():
+    train, val = split_episodes(40, 0.1, seed=0, task="reach")
+    assert len(val) == 4 and sorted(train + val) == list(range(40))
+    assert (train, val) == split_episodes(40, 0.1, seed=0, task="reach")
+    assert val != split_episodes(40, 0.1, seed=1, task="reach")[1]
+    assert split_episodes(2, 0.1, 0, "reach")[1] != [] and split_episodes(1, 0.1, 0, "reach") == ([0], [])
+    with pytest.raises(ValueError, match="val_episodes"):
+        split_episodes(10, 1.0, 0, "reach")
+
+
+def test_action_chunk_datamodule(small_store_dir, small_store):
+    dm = ActionChunkDataModule(str(small_store_dir), "reach", batch_size=16, val_episodes=0.34, num_points=64, action_dim=4)
+    dm.setup("fit")
+    train_eps = {int(np.searchsorted(small_store.episode_ends, t, side="right")) for t in dm.train_dataset.frames}
+    val_eps = {int(np.searchsorted(small_store.episode_ends, t, side="right")) for t in dm.val_dataset.frames}
+    assert train_eps and val_eps and not train_eps & val_eps and train_eps | val_eps == {0, 1, 2}
+    # Statistics from the training split only.
+    train_actions = small_store.read("action", dm.train_dataset.frames)
+    np.testing.assert_allclose(dm.action_normalizer.low.numpy(), train_actions.min(0))
+    np.testing.assert_allclose(dm.action_normalizer.high.numpy(), train_actions.max(0))
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["point_cloud"].shape == (16, 64, 3) and batch["action"].shape == (16, 4, 4) and len(batch["instruction"]) == 16
+    assert dm.instructions == ["reach the goal position with the gripper"]
+    # The statistics travel in checkpoints: a fresh module restores them, before or after setup.
+    saved = dm.state_dict()
+    fresh = ActionChunkDataModule(str(small_store_dir), "reach", batch_size=16, val_episodes=0.0, num_points=64)
+    fresh.load_state_dict(saved)
+    fresh.setup("fit")
+    assert torch.equal(fresh.action_normalizer.low, dm.action_normalizer.low) and fresh.val_dataloader() == []
+
+
+def test_datamodules_check_the_stores(small_store_dir):
+    with pytest.raises(ValueError, match="num_points=1024 but .* 64 points"):
+        GeometryDataModule(str(small_store_dir), "reach", batch_size=4).setup("fit")
+    with pytest.raises(ValueError, match="action_dim=7 but .* 4-D actions"):
+        ActionChunkDataModule(str(small_store_dir), ["reach"], batch_size=4, num_points=64, action_dim=7).setup("fit")
+    with pytest.raises(ValueError, match="unknown MetaWorld task"):
+        GeometryDataModule(str(small_store_dir), "reech", batch_size=4)
+    with pytest.raises(Exception, match="not a zarr store"):
+        GeometryDataModule(str(small_store_dir), "drawer-open", batch_size=4, num_points=64).setup("fit")
+
+
+def test_geometry_datamodule_with_workers(small_store_dir, small_store):
+    dm = GeometryDataModule(str(small_store_dir), "reach", batch_size=8, num_workers=2, max_episodes=2, val_episodes=0.5, num_points=64)
+    dm.setup("fit")
+    used = np.concatenate([dm.train_dataset.frames, dm.val_dataset.frames])
+    assert used.max() < small_store.episode_ends[1]  # max_episodes=2: episodes 0 and 1 only
+    batches = list(dm.train_dataloader())
+    assert batches and batches[0]["points"].shape == (8, 64, 3) and batches[0]["next_points"].shape == (8, 64, 3)
+
+
+def test_multi_task_mixing_and_balance(small_store_dir, tmp_path):
+    # Two tasks at the same point count: a second small store (button-press, 64 points).
+    from lift3dvla.data.collect import CollectConfig, collect
+
+    out = tmp_path / "mix"
+    shutil.copytree(store_path(small_store_dir, "reach"), store_path(out, "reach"))
+    collect(CollectConfig(tasks=("button-press",), episodes=1, out=str(out), num_points=64, rgb=False))
+    dm = ActionChunkDataModule(str(out), "reach,button-press", batch_size=32, val_episodes=0.0, num_points=64, balance_tasks=True)
+    dm.setup("fit")
+    per_task = dm.train_dataset.frames_per_store()
+    assert len(per_task) == 2 and per_task.min() > 0
+    tasks = torch.cat([batch["task"] for batch in dm.train_dataloader()])
+    share = (tasks == 1).float().mean().item()
+    assert abs(share - 0.5) < 0.15  # balanced, whatever the frame counts
+    assert dm.instructions[1] == "press the button from the front"
+
+
+# -- looking at the data ------------------------------------------------------------------------------
+
+
+def test_export_ply_round_trip(rgb_store, tmp_path):
+    cloud, colors = rgb_store.read("point_cloud", 3), rgb_store.read("point_rgb", 3)
+    path = export_ply(cloud, tmp_path / "frame.ply", colors=colors)
+    loaded = trimesh.load(path)
+    np.testing.assert_allclose(loaded.vertices, cloud, atol=1e-6)
+    np.testing.assert_array_equal(loaded.colors[:, :3], colors)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        export_ply(np.zeros((4, 2)), tmp_path / "bad.ply")
+
+
+def test_notebook_runs_on_a_store(rgb_store_dir, tmp_path):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    notebook = nbformat.read(ROOT / "notebooks" / "data.ipynb", as_version=4)
+    os.environ["LIFT3DVLA_DATA_DIR"] = str(rgb_store_dir)
+    try:
+        nbclient.NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    finally:
+        del os.environ["LIFT3DVLA_DATA_DIR"]
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
+    assert not any(o.get("output_type") == "error" for o in outputs)

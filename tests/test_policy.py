@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from lift3dvla.callbacks import RolloutEvaluation
 from lift3dvla.data import ActionChunkDataModule, DemoStore
+from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.data.store import store_path
 from lift3dvla.envs import MetaWorldPointCloudEnv, make_vector_env
 from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
@@ -26,40 +27,48 @@ from lift3dvla.training import SingleTaskPolicy
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def datamodule(store_dir, **kwargs) -> ActionChunkDataModule:
-    return ActionChunkDataModule(str(store_dir), "reach", **{"batch_size": 32, "num_points": 64, "horizon": 2, "val_episodes": 0.0, **kwargs})
+TASK = "button-press"  # its target is visible in the cloud (reach's goal is not)
+
+
+def datamodule(store_dir, task: str = "reach", **kwargs) -> ActionChunkDataModule:
+    defaults = {"batch_size": 32, "num_points": 64, "horizon": 2, "val_episodes": 0.0}
+    return ActionChunkDataModule(str(store_dir), task, **{**defaults, **kwargs})
 
 
 @pytest.fixture(scope="module")
-def trained(small_store_dir, tmp_path_factory):
-    """A PointNet + state policy overfit on the small store's reach demonstrations."""
+def button_store_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("button")
+    collect(CollectConfig(tasks=(TASK,), episodes=3, out=str(out), num_points=256, rgb=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(button_store_dir, tmp_path_factory):
+    """A PointNet + state policy overfit on three button-press demonstrations."""
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("policy")
     policy = SingleTaskPolicy(horizon=2, execute_steps=1, lr=3e-3)
     trainer = Trainer(accelerator="cpu", max_steps=400, logger=False, enable_checkpointing=False,
                       enable_progress_bar=False, enable_model_summary=False, default_root_dir=out)
-    trainer.fit(policy, datamodule=datamodule(small_store_dir))
+    trainer.fit(policy, datamodule=datamodule(button_store_dir, TASK, num_points=256))
     path = out / "policy.ckpt"
     trainer.save_checkpoint(path)
     return policy.eval(), path
 
 
-def demo_seeds(store_dir) -> list[int]:
-    return [int(s) for s in DemoStore.open(store_path(store_dir, "reach")).episode_seeds]
-
-
-def test_overfit_policy_solves_its_demonstrations(trained, small_store_dir):
+def test_overfit_policy_solves_its_demonstrations(trained, button_store_dir):
     policy, _ = trained
-    env = MetaWorldPointCloudEnv("reach", **policy.env_kwargs())
-    results = [run_episode(policy, env, "reach", seed, max_steps=150) for seed in demo_seeds(small_store_dir)]
+    seeds = DemoStore.open(store_path(button_store_dir, TASK)).episode_seeds
+    env = MetaWorldPointCloudEnv(TASK, **policy.env_kwargs())
+    results = [run_episode(policy, env, TASK, int(seed), max_steps=200) for seed in seeds]
     env.close()
-    assert sum(r.success for r in results) >= 1, [(r.success, r.steps) for r in results]
+    assert sum(r.success for r in results) >= 2, [(r.success, r.steps) for r in results]
 
 
 def test_checkpoint_reloads_and_acts_identically(trained):
     policy, path = trained
     reloaded = load_policy(path)
-    env = MetaWorldPointCloudEnv("reach", **policy.env_kwargs())
+    env = MetaWorldPointCloudEnv(TASK, **policy.env_kwargs())
     obs, _ = env.reset(seed=123)
     policy.reset(), reloaded.reset()
     for _ in range(3):
@@ -72,27 +81,27 @@ def test_checkpoint_reloads_and_acts_identically(trained):
 
 def test_rollouts_are_deterministic_and_summaries_match_episodes(trained):
     _, path = trained
-    first = evaluate(str(path), ["reach"], [0, 1], 2, workers=0, max_steps=30, progress=False)
-    second = evaluate(str(path), ["reach"], [0, 1], 2, workers=0, max_steps=30, progress=False)
+    first = evaluate(str(path), [TASK], [0, 1], 2, workers=0, max_steps=30, progress=False)
+    second = evaluate(str(path), [TASK], [0, 1], 2, workers=0, max_steps=30, progress=False)
     assert not any(r.error for r in first)
     assert [r.to_json() for r in first] == [r.to_json() for r in second]
     summary = summarize(first, [0, 1], 2)
-    rates = summary["per_task"]["reach"]["success_rate_per_seed"]
+    rates = summary["per_task"][TASK]["success_rate_per_seed"]
     assert rates["0"] == np.mean([r.success for r in first[:2]]) and rates["1"] == np.mean([r.success for r in first[2:]])
 
 
 def test_a_failing_rollout_is_reported_and_the_rest_go_on(trained):
     _, path = trained
-    results = evaluate(str(path), ["no-such-task", "reach"], [0], 1, workers=1, max_steps=5, progress=False)
+    results = evaluate(str(path), ["no-such-task", TASK], [0], 1, workers=1, max_steps=5, progress=False)
     bad, good = results
     assert (bad.task, bad.success) == ("no-such-task", False) and "no-such-task" in bad.error
-    assert good.task == "reach" and good.error is None and good.steps > 0
+    assert good.task == TASK and good.error is None and good.steps > 0
 
 
 def test_eval_cli_writes_the_documented_json(trained, tmp_path):
     _, path = trained
     out = tmp_path / "eval.json"
-    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(path), "--tasks", "reach", "--episodes", "2",
+    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(path), "--tasks", TASK, "--episodes", "2",
            "--seeds", "0,1", "--workers", "1", "--max-steps", "20", "--out", str(out), "--video-dir", str(tmp_path / "videos"), "--no-progress"]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -101,12 +110,12 @@ def test_eval_cli_writes_the_documented_json(trained, tmp_path):
     episodes = report["per_episode"]
     assert len(episodes) == 4
     assert {"task", "seed", "success", "first_success_step", "episode_return"} <= set(episodes[0])
-    row = report["per_task"]["reach"]
+    row = report["per_task"][TASK]
     by_seed = [np.mean([e["success"] for e in episodes[:2]]), np.mean([e["success"] for e in episodes[2:]])]
     assert list(row["success_rate_per_seed"].values()) == by_seed
     assert row["success_rate"] == pytest.approx(np.mean(by_seed)) and row["std"] == pytest.approx(np.std(by_seed))
     assert report["overall"]["success_rate"] == pytest.approx(row["success_rate"])
-    assert list((tmp_path / "videos").glob("reach-*.gif"))
+    assert list((tmp_path / "videos").glob(f"{TASK}-*.gif"))
 
 
 @pytest.mark.parametrize(
@@ -166,8 +175,8 @@ def test_metaworld_harness_scores_our_policy(trained):
     from metaworld.evaluation import evaluation
 
     policy, _ = trained
-    envs = make_vector_env(["reach"], envs_per_task=2, max_steps=15, **{k: v for k, v in policy.env_kwargs().items()})
+    envs = make_vector_env([TASK], envs_per_task=2, max_steps=15, **policy.env_kwargs())
     mean_success, mean_return, per_task, returns = evaluation(MetaWorldAgent(policy), envs, num_episodes=2)
     envs.close()
-    assert set(per_task) == {"reach-v3"} and 0.0 <= mean_success <= 1.0  # MetaWorld's own task names
-    assert len(returns["reach-v3"]) == 2
+    assert set(per_task) == {f"{TASK}-v3"} and 0.0 <= mean_success <= 1.0  # MetaWorld's own task names
+    assert len(returns[f"{TASK}-v3"]) == 2

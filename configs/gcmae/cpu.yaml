@@ -4,10 +4,11 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 8
+  max_steps: 400     # about 6 minutes on a 2-core CPU at batch 32
+  max_epochs: -1
   log_every_n_steps: 10
-  val_check_interval: null
-  check_val_every_n_epoch: 1
+  val_check_interval: 50
+  check_val_every_n_epoch: null
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args:

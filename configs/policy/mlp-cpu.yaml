@@ -7,7 +7,7 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 30
+  max_epochs: 20
   log_every_n_steps: 10
   check_val_every_n_epoch: 5
   logger:

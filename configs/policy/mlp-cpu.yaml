@@ -21,13 +21,18 @@ trainer:
         every_n_epochs: 10
         episodes: 10
         workers: 2
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # the best rollout success
       init_args:
         monitor: rollout/success_mean
         mode: max
-        save_last: true
         save_on_train_epoch_end: true
+        every_n_epochs: 10   # the epochs RolloutEvaluation runs on
         filename: "best-{epoch:02d}"
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt every epoch, for --ckpt_path last
+      init_args:
+        save_last: true
+        save_top_k: 0
+        save_on_train_epoch_end: true
 model:
   class_path: lift3dvla.training.SingleTaskPolicy
   init_args:

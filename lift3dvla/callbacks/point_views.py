@@ -46,14 +46,24 @@ def gcmae_views(pl_module: LightningModule, batch: dict) -> dict[str, np.ndarray
 
 
 def views_figure(views: dict[str, np.ndarray]) -> plt.Figure:
-    """Top (x-y) and side (x-z) projections of each point set."""
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
-    for ax, (i, j, title) in zip(axes, [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]):
-        for name, pts in views.items():
-            ax.scatter(pts[:, i], pts[:, j], s=2, color=np.array(SETS[name]) / 255, label=name)
-        ax.set_title(title)
-        ax.set_aspect("equal", adjustable="datalim")
-    axes[0].legend(loc="lower left", fontsize=7, markerscale=4)
+    """Top (x, y) and side (x, z) projections: the input with what was hidden, then the predictions
+    over the faint ground truth, so no set hides another."""
+    panels = [("input", ["visible", "ground truth"]), ("predictions", ["static reconstruction", "dynamic forecast"])]
+    fig, axes = plt.subplots(2, 2, figsize=(9, 8), sharex=True)
+    for row, (i, j, view) in enumerate([(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]):
+        for col, (title, names) in enumerate(panels):
+            ax = axes[row, col]
+            if col == 1 and "ground truth" in views:
+                gt = views["ground truth"]
+                ax.scatter(gt[:, i], gt[:, j], s=1, color=np.array(SETS["ground truth"]) / 255, alpha=0.25)
+            for name in names:
+                if name in views:
+                    pts = views[name]
+                    ax.scatter(pts[:, i], pts[:, j], s=2, color=np.array(SETS[name]) / 255, label=name)
+            ax.set_title(f"{title}: {view}", fontsize=9)
+            ax.set_aspect("equal", adjustable="datalim")
+            if row == 0:
+                ax.legend(loc="lower left", fontsize=7, markerscale=4)
     fig.tight_layout()
     return fig
 

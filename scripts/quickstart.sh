@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 Q=${QUICKSTART_DIR:-runs/quickstart}
 PYTHON=${PYTHON:-.venv/bin/python}
-TASK=${QUICKSTART_TASK:-reach}
+TASK=${QUICKSTART_TASK:-button-press}
 CLI=("$PYTHON" -m lift3dvla.cli)
 LOG=(--trainer.logger.init_args.save_dir "$Q/runs" --trainer.logger.init_args.version quickstart)
 start=$(date +%s)

@@ -55,7 +55,7 @@ data:
   class_path: lift3dvla.data.GeometryDataModule
   init_args:
     data_dir: runs/quickstart/data
-    tasks: reach
+    tasks: button-press
     batch_size: 32
     num_workers: 1
     frame_gap: 1

@@ -2,12 +2,12 @@
 # with rollout evaluation in MetaWorld during training.
 #   lift3dvla fit -c configs/policy/mlp-cpu.yaml \
 #     --model.init_args.encoder_path runs/gcmae-cpu/version_0/checkpoints/encoder.pt \
-#     --data.init_args.data_dir runs/quickstart/data --data.init_args.tasks reach
+#     --data.init_args.data_dir runs/quickstart/data --data.init_args.tasks button-press
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 20
+  max_epochs: 10
   log_every_n_steps: 10
   check_val_every_n_epoch: 5
   logger:
@@ -18,7 +18,7 @@ trainer:
   callbacks:
     - class_path: lift3dvla.callbacks.RolloutEvaluation
       init_args:
-        every_n_epochs: 10
+        every_n_epochs: 5
         episodes: 10
         workers: 2
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # the best rollout success
@@ -26,7 +26,7 @@ trainer:
         monitor: rollout/success_mean
         mode: max
         save_on_train_epoch_end: true
-        every_n_epochs: 10   # the epochs RolloutEvaluation runs on
+        every_n_epochs: 5   # the epochs RolloutEvaluation runs on
         filename: "best-{epoch:02d}"
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt every epoch, for --ckpt_path last
       init_args:
@@ -49,7 +49,7 @@ data:
   class_path: lift3dvla.data.ActionChunkDataModule
   init_args:
     data_dir: runs/quickstart/data
-    tasks: reach
+    tasks: button-press
     batch_size: 32
     num_workers: 1
     horizon: 1

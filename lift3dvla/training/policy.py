@@ -110,7 +110,8 @@ class SingleTaskPolicy(PolicyMixin, LightningModule):
         if observation not in ("points", "rgb"):
             raise ValueError(f"observation must be 'points' or 'rgb', got {observation!r}")
         _check_execute_steps(execute_steps, horizon)
-        self.save_hyperparameters()
+        # The encoder is rebuilt from the config stored with each checkpoint (load_policy), not from hparams.
+        self.save_hyperparameters(ignore=["encoder"])
         if encoder_path is not None:
             encoder = LiftedPointEncoder.load(encoder_path, trainable=encoder_trainable, lora_rank=lora_rank or None)
         elif encoder is None:

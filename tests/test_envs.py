@@ -181,6 +181,11 @@ def test_fast_fps_picks_the_same_points_as_geometry_fps(reach_env):
     reference = farthest_point_sample(inside[None], 256)[0].numpy()
     assert fast[0] == reference[0] == 0
     assert set(fast.tolist()) == set(reference.tolist())  # the order of exact ties may differ
+    # Random clouds have no ties: the very same sequence (approximate FPS variants fail this).
+    cloud = np.random.default_rng(0).uniform(-1, 1, (3000, 3)).astype(np.float32)
+    np.testing.assert_array_equal(
+        farthest_point_indices(cloud, 300), farthest_point_sample(torch.from_numpy(cloud)[None], 300)[0].numpy()
+    )
 
 
 def test_sample_cloud_repeats_and_errors():

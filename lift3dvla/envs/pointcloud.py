@@ -6,7 +6,6 @@ when too few survive the crop (the count is kept so stores can say so), and an e
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import fpsample
@@ -20,8 +19,6 @@ from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
 # table-top workspace without the table plane, the same box the encoders normalise by.
 DEFAULT_CROP_BOX = METAWORLD_WORKSPACE
 
-# QuickFPS bucket-tree height: 2**5 points per leaf suits clouds of a few thousand points.
-_KD_HEIGHT = 5
 # Depth slack (metres) of the ray-box prefilter; crop_mask then decides exactly.
 _DEPTH_SLACK = 1e-4
 
@@ -49,16 +46,16 @@ def farthest_point_indices(points: np.ndarray, num_samples: int) -> np.ndarray:
     """Farthest point sampling of one cloud, starting from point 0. points: (N, 3), N >= num_samples
     -> (num_samples,) int64 distinct indices.
 
-    The same algorithm as ``lift3dvla.geometry.farthest_point_sample`` (exact FPS; tests check both pick
-    the same points), run by fpsample's QuickFPS: about 1.5 ms for 1024 of 7000 points against 80 ms
-    for the torch loop, which would otherwise cost more than rendering the frame.
+    The same exact algorithm as ``lift3dvla.geometry.farthest_point_sample`` (tests check both pick the
+    same points), run by fpsample's compiled vanilla FPS, several times faster than the torch loop on
+    one cloud of thousands of points. (fpsample's bucket / kd-tree variants are faster still but do
+    not return the exact FPS set.)
     """
     n = points.shape[0]
     if not 1 <= num_samples <= n:
         raise ValueError(f"num_samples must be in [1, N={n}] (the cloud's point count), got {num_samples}")
-    height = max(1, min(_KD_HEIGHT, int(math.log2(n))))
     pts = np.ascontiguousarray(points, dtype=np.float32)
-    return fpsample.bucket_fps_kdline_sampling(pts, num_samples, h=height, start_idx=0).astype(np.int64)
+    return fpsample.fps_sampling(pts, num_samples, start_idx=0).astype(np.int64)
 
 
 def resample_cloud(inside: np.ndarray, num_points: int, colors: np.ndarray | None, crop_min, crop_max) -> CloudSample:

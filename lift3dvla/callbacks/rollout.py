@@ -45,7 +45,7 @@ class RolloutEvaluation(Callback):
         self.max_steps, self.workers, self.video, self.run_at_fit_end = max_steps, workers, video, run_at_fit_end
         self.best: float | None = None
         self.best_epoch: int | None = None
-        self._last_epoch: int | None = None
+        self._last_step: int | None = None
 
     def state_dict(self) -> dict:
         return {"best": self.best, "best_epoch": self.best_epoch}
@@ -58,14 +58,15 @@ class RolloutEvaluation(Callback):
             self.run(trainer, pl_module)
 
     def on_fit_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        if self.run_at_fit_end and self._last_epoch != trainer.current_epoch:
+        # Not again when the last epoch's rollouts already saw these weights.
+        if self.run_at_fit_end and self._last_step != trainer.global_step:
             self.run(trainer, pl_module)
 
     def run(self, trainer: Trainer, pl_module: LightningModule) -> dict:
         tasks = self.tasks or list(pl_module.hparams.get("trained_tasks") or [])
         if not tasks:
             raise ValueError("RolloutEvaluation needs `tasks`, or a policy that records its training tasks")
-        self._last_epoch = trainer.current_epoch
+        self._last_step = trainer.global_step
         with tempfile.TemporaryDirectory() as tmp:
             snapshot = Path(tmp) / "policy.ckpt"
             trainer.save_checkpoint(snapshot, weights_only=True)

@@ -25,6 +25,7 @@ TINY = [
     "--model.init_args.encoder.init_args.group_size=8",
     "--model.init_args.decoder_depth=1",
     "--data.init_args.num_points=64",
+    "--data.init_args.tasks=reach",
     "--data.init_args.batch_size=8",
     "--data.init_args.num_workers=0",
     "--data.init_args.val_episodes=0.34",

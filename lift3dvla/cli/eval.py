@@ -42,8 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
-    fail = build_parser().error
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    fail = parser.error
     if args.episodes < 1:
         fail(f"--episodes must be >= 1, got {args.episodes}")
     if args.workers < 0:

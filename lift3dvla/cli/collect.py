@@ -4,7 +4,7 @@
                       [--seed S] [--rgb/--no-rgb] [--point-colors] [--camera corner] [--image-size 224]
                       [--num-points 1024] [--crop-min X,Y,Z] [--crop-max X,Y,Z] [--repair]
 
-Rerunning the same command resumes; see docs/data.md for the store layout.
+Rerunning the same command resumes; the README section "MetaWorld demonstrations" has the store layout.
 """
 
 from __future__ import annotations

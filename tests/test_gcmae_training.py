@@ -12,7 +12,6 @@ import torch
 from lightning.pytorch import Trainer
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from lift3dvla.callbacks import EncoderExport, PointCloudViews
 from lift3dvla.data import GeometryDataModule
 from lift3dvla.models import LiftedPointEncoder
 from lift3dvla.training import GCMAE

@@ -24,13 +24,14 @@ log = logging.getLogger(__name__)
 _worker: dict = {}
 
 
-def _init_worker(checkpoint: str, env_overrides: dict | None) -> None:
+def _init_worker(checkpoint: str, env_overrides: dict | None, own_process: bool = True) -> None:
     import torch
 
     import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo)
     from lift3dvla.evaluation.loading import load_policy
 
-    torch.set_num_threads(1)  # one core per worker: workers, not threads, give the parallelism
+    if own_process:  # one core per worker: workers, not threads, give the parallelism
+        torch.set_num_threads(1)
     _worker.update(policy=load_policy(checkpoint), envs={}, env_overrides=env_overrides or {})
 
 
@@ -84,10 +85,15 @@ def evaluate(
         bar.update()
         bar.set_postfix(success=f"{sum(r.success for r in results) / len(results):.2f}")
 
-    if workers == 0:
-        _init_worker(checkpoint, env_overrides)
-        for job in jobs:
-            done(_run_job(*job))
+    if workers == 0:  # in this process: leave its thread count alone and close the envs afterwards
+        _init_worker(checkpoint, env_overrides, own_process=False)
+        try:
+            for job in jobs:
+                done(_run_job(*job))
+        finally:
+            for env in _worker["envs"].values():
+                env.close()
+            _worker.clear()
     else:
         _run_in_pool(jobs, checkpoint, env_overrides, workers, done)
     bar.close()

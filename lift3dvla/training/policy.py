@@ -139,7 +139,6 @@ class SingleTaskPolicy(PolicyMixin, LightningModule):
             if self.head is None:
                 raise ValueError("state_dim and action_dim are unknown: give them, or train with an ActionChunkDataModule")
             return
-        datamodule.setup(stage)
         state_dim, action_dim = datamodule.state_normalizer.dim, datamodule.action_normalizer.dim
         if self.head is None:
             self._build_head(state_dim, action_dim)

@@ -1,12 +1,17 @@
 """Rollout throughput: policy-driven env steps against the bare env, and two workers against one.
 
-    python benchmarks/rollout.py [--task reach] [--steps 150] [--episodes 4]
+    python benchmarks/rollout.py [--policy mlp|vla] [--task reach] [--steps 150] [--episodes 4]
 
-``env_steps_per_s``: the MLP policy (lifted CPU encoder, LoRA r = 2, point-cloud observations)
-stepping one env in this process; ``env_limit_steps_per_s``: the same wrapper stepping zero actions
-(same run); ``ratio`` = policy / limit. ``workers2_speedup``: rollout throughput of
-``lift3dvla.evaluation.evaluate`` with 2 worker processes over 1 (pool start-up included).
-``policy_latency_ms``: one planning call of ``act`` (encoder + head) on one observation.
+``env_steps_per_s``: the policy (``mlp``: lifted CPU encoder, LoRA r = 2, BatchNorm MLP; ``vla``: the
+frozen encoder and the CPU LayerwiseVLA of configs/policy/vla-cpu.yaml) stepping one env in this
+process; ``env_limit_steps_per_s``: the same wrapper stepping zero actions (same run); ``ratio`` =
+policy / limit. ``workers2_speedup``: rollout throughput of ``lift3dvla.evaluation.evaluate`` with 2
+worker processes over 1 (pool start-up included). ``policy_latency_ms``: one planning call of ``act``
+(encoder + head) on one observation.
+
+With ``--policy vla`` also, for the action model alone on one observation's prefix:
+``chunk_cached_ms`` (4-step DDIM reusing the prefix's key/value cache), ``chunk_uncached_ms`` (4 full
+passes), ``full_forward_ms`` (one pass over prefix + suffix) and ``cached_over_forward`` (aim <= 1.6).
 """
 
 from __future__ import annotations
@@ -29,14 +34,18 @@ from lift3dvla.data.normalize import Normalizer  # noqa: E402
 from lift3dvla.envs import ACTION_DIM, DEFAULT_CROP_BOX, STATE_DIM, MetaWorldPointCloudEnv  # noqa: E402
 from lift3dvla.evaluation import evaluate  # noqa: E402
 from lift3dvla.models import LiftedPointEncoder  # noqa: E402
-from lift3dvla.training import SingleTaskPolicy  # noqa: E402
+from lift3dvla.training import LayerwiseVLA, SingleTaskPolicy  # noqa: E402
+from lift3dvla.training.policy import observation_batch  # noqa: E402
 
 ENV = {"camera": "corner", "image_size": 224, "num_points": 1024, "crop_min": DEFAULT_CROP_BOX[0], "crop_max": DEFAULT_CROP_BOX[1]}
 
 
-def build_policy(task: str) -> SingleTaskPolicy:
-    encoder = LiftedPointEncoder(lora_rank=2, trainable="lora")
-    policy = SingleTaskPolicy(encoder=encoder, state_dim=STATE_DIM, action_dim=ACTION_DIM, trained_tasks=[task], env=ENV)
+def build_policy(kind: str, task: str) -> SingleTaskPolicy | LayerwiseVLA:
+    dims = {"state_dim": STATE_DIM, "action_dim": ACTION_DIM, "trained_tasks": [task], "env": ENV}
+    if kind == "mlp":
+        policy = SingleTaskPolicy(encoder=LiftedPointEncoder(lora_rank=2, trainable="lora"), **dims)
+    else:  # the sizes of configs/policy/vla-cpu.yaml
+        policy = LayerwiseVLA(encoder=LiftedPointEncoder(trainable="none"), num_action_layers=2, layer_stride=2, horizon=4, **dims)
     policy.state_normalizer.load_state_dict(Normalizer.from_stats([-1.0] * STATE_DIM, [1.0] * STATE_DIM).state_dict())
     policy.action_normalizer.load_state_dict(Normalizer.from_stats([-1.0] * ACTION_DIM, [1.0] * ACTION_DIM).state_dict())
     return policy.eval()
@@ -52,14 +61,27 @@ def steps_per_s(env: MetaWorldPointCloudEnv, act, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+@torch.no_grad()
+def vla_chunk_timings(policy: LayerwiseVLA, obs: dict) -> dict:
+    model = policy.head
+    prefix = policy.prefix(observation_batch(obs))
+    noisy, t = torch.randn(1, model.horizon, model.action_dim), torch.tensor([99])
+    cached = median_ms(lambda: model.sample(prefix, use_cache=True), repeats=20)
+    uncached = median_ms(lambda: model.sample(prefix, use_cache=False), repeats=20)
+    forward = median_ms(lambda: model(prefix, noisy, t), repeats=20)
+    return {"prefix_tokens": prefix.shape[1], "chunk_cached_ms": cached, "chunk_uncached_ms": uncached,
+            "full_forward_ms": forward, "cached_over_forward": cached / forward, "uncached_over_forward": uncached / forward}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", choices=["mlp", "vla"], default="mlp")
     parser.add_argument("--task", default="reach")
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--episodes", type=int, default=4, help="episodes per worker-count run (max 100 steps each)")
     args = parser.parse_args()
     torch.manual_seed(0)
-    policy = build_policy(args.task)
+    policy = build_policy(args.policy, args.task)
     env = MetaWorldPointCloudEnv(args.task, **ENV)
     zero = np.zeros(ACTION_DIM, dtype=np.float32)
     limit = steps_per_s(env, lambda obs: zero, args.steps)
@@ -72,6 +94,7 @@ def main() -> None:
         policy.act(obs)
 
     latency = median_ms(plan, repeats=20)
+    extra = vla_chunk_timings(policy, obs) if args.policy == "vla" else {}
     env.close()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,7 +111,7 @@ def main() -> None:
         "task": args.task, "threads": torch.get_num_threads(),
         "env_steps_per_s": with_policy, "env_limit_steps_per_s": limit, "ratio": with_policy / limit,
         "workers1_steps_per_s": rates[1], "workers2_steps_per_s": rates[2], "workers2_speedup": rates[2] / rates[1],
-        "policy_latency_ms": latency,
+        "policy": args.policy, "policy_latency_ms": latency, **extra,
     })
 
 

@@ -97,6 +97,22 @@ def test_a_failing_rollout_is_reported_and_the_rest_go_on(trained):
     assert good.task == TASK and good.error is None and good.steps > 0
 
 
+def test_a_dead_rollout_worker_is_reported_and_the_rest_go_on(trained, tmp_path, monkeypatch):
+    from lift3dvla.envs import instruction
+
+    _, path = trained
+    checkpoint = torch.load(path, weights_only=False)
+    checkpoint["policy_class"] = "crashing_policy.CrashingPolicy"  # tests/helpers: spawned workers inherit sys.path
+    crashing = tmp_path / "crashing.ckpt"
+    torch.save(checkpoint, crashing)
+    monkeypatch.syspath_prepend(str(ROOT / "tests/helpers"))
+    monkeypatch.setenv("LIFT3DVLA_CRASH_INSTRUCTION", instruction("reach"))
+    results = evaluate(str(crashing), ["reach", TASK], [0], 1, workers=1, max_steps=5, progress=False)
+    dead, alive = results
+    assert (dead.task, dead.seed, dead.success) == ("reach", 100_000, False) and "worker process died" in dead.error
+    assert alive.task == TASK and alive.error is None and alive.steps == 5
+
+
 def test_eval_cli_writes_the_documented_json(trained, tmp_path):
     _, path = trained
     out = tmp_path / "eval.json"

@@ -7,6 +7,7 @@ Observation dict (METHOD.md "Observation, action"):
     state            (4,) float32: end-effector xyz + gripper opening (MetaWorld obs[:4])
     intrinsics       (3, 3) float32 of the camera
     camera_to_world  (4, 4) float32 camera pose
+    instruction      str, the task's language instruction (lift3dvla.envs.tasks.INSTRUCTIONS)
 Actions are MetaWorld's 4-D (dx, dy, dz, grip) in [-1, 1]. Episodes truncate at ``max_steps``;
 ``info["success"]`` is reported at every step.
 
@@ -18,6 +19,7 @@ ones ``metaworld.evaluation.evaluation`` reads through a vector env.
 
 from __future__ import annotations
 
+import string
 from typing import Any
 
 import gymnasium as gym
@@ -92,6 +94,8 @@ class MetaWorldPointCloudEnv(gym.Env):
             "state": _unbounded((STATE_DIM,)),
             "intrinsics": _unbounded((3, 3)),
             "camera_to_world": _unbounded((4, 4)),
+            # The task's language instruction, for language-conditioned policies.
+            "instruction": gym.spaces.Text(max_length=512, charset=string.printable),
         }
         if point_colors:
             spaces["point_rgb"] = gym.spaces.Box(0, 255, (num_points, 3), dtype=np.uint8)
@@ -142,6 +146,7 @@ class MetaWorldPointCloudEnv(gym.Env):
             "state": self.last_raw_obs[:STATE_DIM].astype(np.float32),
             "intrinsics": self.camera.intrinsics.astype(np.float32),
             "camera_to_world": pose.copy(),
+            "instruction": self.instruction,
         }
         if self.point_colors:
             obs["point_rgb"] = cloud.colors

@@ -35,7 +35,8 @@ class MetaWorldAgent:
         need = [i for i in range(num_envs) if not self.queues[i]]
         if need:
             rows = [observation_batch({k: v[i] for k, v in observations.items()}, self.policy.device) for i in need]
-            batch = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
+            batch = {k: [x for r in rows for x in r[k]] if isinstance(rows[0][k], list) else torch.cat([r[k] for r in rows])
+                     for k in rows[0]}
             chunks = self.policy.predict_action_chunk(batch)[:, : self.policy.execute_steps].float().cpu().numpy()
             for i, chunk in zip(need, chunks):
                 self.queues[i].extend(chunk)

@@ -71,7 +71,85 @@ def _check_execute_steps(execute_steps: int, horizon: int) -> None:
         raise ValueError(f"execute_steps must be in [1, horizon={horizon}], got {execute_steps}")
 
 
-class SingleTaskPolicy(PolicyMixin, LightningModule):
+class DemonstrationPolicy(PolicyMixin, LightningModule):
+    """What every policy trained on demonstration stores shares: the action-head build once the data's
+    state and action sizes are known, normalisers and observation settings that travel with the
+    checkpoint, the training/validation steps around ``compute_loss``, and the checkpoint record that
+    ``lift3dvla.evaluation.load_policy`` rebuilds the policy from.
+
+    Subclasses set ``self.encoder``, call ``_init_head`` at the end of ``__init__`` and implement
+    ``make_head(state_dim, action_dim)``, ``predict_action_chunk(batch)`` and ``compute_loss(batch)``.
+    """
+
+    encoder: nn.Module
+    head: nn.Module | None
+
+    def make_head(self, state_dim: int, action_dim: int) -> nn.Module:
+        raise NotImplementedError
+
+    def _init_head(self, state_dim: int | None, action_dim: int | None) -> None:
+        """The head now when the sizes are known (a reload), else at setup from the data."""
+        self.head = None
+        if state_dim is not None and action_dim is not None:
+            self._build_head(state_dim, action_dim)
+        self.reset()
+
+    def _build_head(self, state_dim: int, action_dim: int) -> None:
+        self.state_normalizer = Normalizer(state_dim)
+        self.action_normalizer = Normalizer(action_dim)
+        self.head = self.make_head(state_dim, action_dim)
+
+    def setup(self, stage: str) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if datamodule is None or getattr(datamodule, "action_normalizer", None) is None:
+            if self.head is None:
+                raise ValueError("state_dim and action_dim are unknown: give them, or train with an ActionChunkDataModule")
+            return
+        state_dim, action_dim = datamodule.state_normalizer.dim, datamodule.action_normalizer.dim
+        if self.head is None:
+            self._build_head(state_dim, action_dim)
+            self.hparams.update(state_dim=state_dim, action_dim=action_dim)
+        elif (self.hparams.state_dim, self.hparams.action_dim) != (state_dim, action_dim):
+            raise ValueError(
+                f"the data has state_dim={state_dim}, action_dim={action_dim} but the policy was built for "
+                f"state_dim={self.hparams.state_dim}, action_dim={self.hparams.action_dim}"
+            )
+        if datamodule.horizon < self.hparams.horizon:
+            raise ValueError(f"data horizon={datamodule.horizon} is shorter than the policy horizon={self.hparams.horizon}")
+        if stage == "fit":  # normalisation statistics and observation settings travel with the checkpoint
+            self.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
+            self.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
+            settings = [env_settings(store.attrs) for store in datamodule.stores]
+            if any(s != settings[0] for s in settings):
+                raise ValueError(
+                    "the task stores were collected with different observation settings (camera, image size, points, "
+                    f"crop box): {dict(zip(datamodule.tasks, settings))}; collect them alike to train one policy"
+                )
+            self.hparams.update(env=settings[0], trained_tasks=list(datamodule.tasks))
+
+    def env_kwargs(self) -> dict:
+        """MetaWorldPointCloudEnv settings that reproduce the training observations."""
+        if not self.hparams.get("env"):
+            raise ValueError("this policy was never fitted on demonstration stores: its observation settings are unknown")
+        return {**self.hparams.env, "rgb": self.hparams.get("observation") == "rgb" or bool(self.hparams.get("image_tokens"))}
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        loss = self.compute_loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["state"]))
+        return loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self.log("val/loss", self.compute_loss(batch), batch_size=len(batch["state"]), sync_dist=True)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # Evaluators rebuild any policy from its checkpoint alone (lift3dvla.evaluation.load_policy),
+        # without the stage-1 file it was built from.
+        checkpoint["policy_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
+        checkpoint["encoder_class"] = f"{type(self.encoder).__module__}.{type(self.encoder).__qualname__}"
+        checkpoint["encoder_config"] = dict(self.encoder.config)
+
+
+class SingleTaskPolicy(DemonstrationPolicy):
     """Pooled encoder feature + normalised state -> BatchNorm MLP -> a chunk of ``horizon`` actions.
 
     Args:
@@ -122,44 +200,11 @@ class SingleTaskPolicy(PolicyMixin, LightningModule):
             raise ValueError("observation='rgb' needs a LiftedPointEncoder (its ViT encodes the images)")
         self.encoder = encoder
         self.execute_steps = execute_steps
-        self.head: nn.Module | None = None
-        if state_dim is not None and action_dim is not None:
-            self._build_head(state_dim, action_dim)
-        self.reset()
+        self._init_head(state_dim, action_dim)
 
-    def _build_head(self, state_dim: int, action_dim: int) -> None:
+    def make_head(self, state_dim: int, action_dim: int) -> MLPActionHead:
         h = self.hparams
-        self.state_normalizer = Normalizer(state_dim)
-        self.action_normalizer = Normalizer(action_dim)
-        self.head = MLPActionHead(self.encoder.embed_dim + state_dim, action_dim, h.horizon, h.hidden_dim, h.num_layers)
-
-    def setup(self, stage: str) -> None:
-        datamodule = getattr(self.trainer, "datamodule", None)
-        if datamodule is None or getattr(datamodule, "action_normalizer", None) is None:
-            if self.head is None:
-                raise ValueError("state_dim and action_dim are unknown: give them, or train with an ActionChunkDataModule")
-            return
-        state_dim, action_dim = datamodule.state_normalizer.dim, datamodule.action_normalizer.dim
-        if self.head is None:
-            self._build_head(state_dim, action_dim)
-            self.hparams.update(state_dim=state_dim, action_dim=action_dim)
-        elif (self.hparams.state_dim, self.hparams.action_dim) != (state_dim, action_dim):
-            raise ValueError(
-                f"the data has state_dim={state_dim}, action_dim={action_dim} but the policy was built for "
-                f"state_dim={self.hparams.state_dim}, action_dim={self.hparams.action_dim}"
-            )
-        if datamodule.horizon < self.hparams.horizon:
-            raise ValueError(f"data horizon={datamodule.horizon} is shorter than the policy horizon={self.hparams.horizon}")
-        if stage == "fit":  # normalisation statistics and observation settings travel with the checkpoint
-            self.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
-            self.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
-            self.hparams.update(env=env_settings(datamodule.stores[0].attrs), trained_tasks=list(datamodule.tasks))
-
-    def env_kwargs(self) -> dict:
-        """MetaWorldPointCloudEnv settings that reproduce the training observations."""
-        if not self.hparams.get("env"):
-            raise ValueError("this policy was never fitted on demonstration stores: its observation settings are unknown")
-        return {**self.hparams.env, "rgb": self.hparams.observation == "rgb"}
+        return MLPActionHead(self.encoder.embed_dim + state_dim, action_dim, h.horizon, h.hidden_dim, h.num_layers)
 
     def features(self, batch: dict) -> torch.Tensor:
         """(B, F + S): the pooled observation feature and the normalised state."""
@@ -181,20 +226,5 @@ class SingleTaskPolicy(PolicyMixin, LightningModule):
         mask = batch["action_mask"][:, :horizon].unsqueeze(-1).to(pred)
         return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1)
 
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        loss = self.compute_loss(batch)
-        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["state"]))
-        return loss
-
-    def validation_step(self, batch: dict, batch_idx: int) -> None:
-        self.log("val/loss", self.compute_loss(batch), batch_size=len(batch["state"]), sync_dist=True)
-
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
-
-    def on_save_checkpoint(self, checkpoint: dict) -> None:
-        # Evaluators rebuild any policy from its checkpoint alone (lift3dvla.evaluation.load_policy),
-        # without the stage-1 file it was built from.
-        checkpoint["policy_class"] = f"{type(self).__module__}.{type(self).__qualname__}"
-        checkpoint["encoder_class"] = f"{type(self.encoder).__module__}.{type(self.encoder).__qualname__}"
-        checkpoint["encoder_config"] = dict(self.encoder.config)

@@ -1,0 +1,170 @@
+"""Lift3D-VLA's layer-wise temporal action model: an LLM whose selected layers each denoise a group of
+action steps (METHOD.md, "Layer-wise temporal action model").
+
+Sequence (one forward pass): [instruction tokens | point tokens (| image tokens) | state] = the prefix,
+then [diffusion timestep | H noisy action tokens] = the suffix. Attention is causal, so the prefix never
+sees the suffix: at inference its key/value cache is computed once and reused by every denoising step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
+from transformers import DynamicCache, LlamaModel
+
+
+def action_layers(num_layers: int, num_action_layers: int, layer_stride: int) -> list[int]:
+    """The 1-based LLM layers that predict actions: l_i = L - s*(n-1-i), i = 0..n-1, ending at L.
+
+    L = 32, n = 4, s = 4 -> [20, 24, 28, 32]; n = 1 -> [L].
+    """
+    if num_action_layers < 1 or layer_stride < 1:
+        raise ValueError(f"num_action_layers and layer_stride must be >= 1, got {num_action_layers} and {layer_stride}")
+    if layer_stride * (num_action_layers - 1) >= num_layers:
+        raise ValueError(
+            f"layer_stride * (num_action_layers - 1) = {layer_stride} * {num_action_layers - 1} must be < the "
+            f"LLM's {num_layers} layers (the first action layer would be layer {num_layers - layer_stride * (num_action_layers - 1)})"
+        )
+    return [num_layers - layer_stride * (num_action_layers - 1 - i) for i in range(num_action_layers)]
+
+
+def step_groups(horizon: int, num_action_layers: int) -> list[range]:
+    """The chunk's H steps split into n consecutive groups, group i for action layer i.
+
+    H = 8, n = 4 -> [0, 1], [2, 3], [4, 5], [6, 7].
+    """
+    if num_action_layers > horizon:
+        raise ValueError(f"num_action_layers={num_action_layers} must be <= horizon={horizon}")
+    if horizon % num_action_layers:
+        raise ValueError(f"horizon={horizon} must be a multiple of num_action_layers={num_action_layers}")
+    size = horizon // num_action_layers
+    return [range(i * size, (i + 1) * size) for i in range(num_action_layers)]
+
+
+class TimestepEmbedding(nn.Module):
+    """Diffusion timesteps (B,) -> (B, D): sinusoidal features through an MLP (as in Diffusion Policy)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, timesteps: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(-math.log(10_000) * torch.arange(half, device=timesteps.device) / max(half - 1, 1))
+        angles = timesteps.float()[:, None] * freqs[None]
+        features = torch.cat([angles.sin(), angles.cos()], dim=-1)
+        return self.mlp(nn.functional.pad(features, (0, self.dim - 2 * half)))
+
+
+class LayerwiseActionModel(nn.Module):
+    """Prefix embeddings + noisy actions -> predicted noise, each step group read from its own LLM layer.
+
+    Args:
+        llm: a transformers LlamaModel (its width D and layer count L).
+        state_dim, action_dim: S and A.
+        horizon: H action steps per chunk; num_action_layers n and layer_stride s select the layers
+            (``action_layers``); H must be a multiple of n.
+        train_timesteps: DDPM steps (100, squared-cosine betas, noise prediction).
+        inference_steps: DDIM steps at inference (4, "trailing" spacing so sampling starts at step 99).
+
+    Shapes: prefix (B, P, D) from ``state_token`` and the caller's tokens; noisy actions (B, H, A);
+    timesteps (B,). Actions live in the normaliser's [-1, 1] range (samples are clipped to it).
+    """
+
+    def __init__(
+        self,
+        llm: LlamaModel,
+        state_dim: int,
+        action_dim: int,
+        horizon: int = 4,
+        num_action_layers: int = 4,
+        layer_stride: int = 2,
+        train_timesteps: int = 100,
+        inference_steps: int = 4,
+    ) -> None:
+        super().__init__()
+        width, num_layers = llm.config.hidden_size, llm.config.num_hidden_layers
+        self.layers = action_layers(num_layers, num_action_layers, layer_stride)
+        self.groups = step_groups(horizon, num_action_layers)
+        if not 1 <= inference_steps <= train_timesteps:
+            raise ValueError(f"inference_steps must be in [1, train_timesteps={train_timesteps}], got {inference_steps}")
+        self.llm, self.horizon, self.action_dim, self.inference_steps = llm, horizon, action_dim, inference_steps
+        self.state_proj = nn.Linear(state_dim, width)
+        self.timestep_embed = TimestepEmbedding(width)
+        self.action_proj = nn.Linear(action_dim, width)
+        self.action_step_embed = nn.Parameter(torch.zeros(1, horizon, width))
+        # Layer l's residual stream has its own scale (only the last one is RMS-normed by the LLM).
+        self.heads = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width), nn.SiLU(), nn.Linear(width, action_dim))
+            for _ in self.layers
+        )
+        schedule = dict(num_train_timesteps=train_timesteps, beta_schedule="squaredcos_cap_v2",
+                        prediction_type="epsilon", clip_sample=True, clip_sample_range=1.0)
+        self.train_scheduler = DDPMScheduler(**schedule)
+        self.sample_scheduler = DDIMScheduler(**schedule, timestep_spacing="trailing", set_alpha_to_one=True)
+
+    @property
+    def width(self) -> int:
+        return self.llm.config.hidden_size
+
+    def state_token(self, state: torch.Tensor) -> torch.Tensor:
+        """(B, S) normalised state -> (B, 1, D)."""
+        return self.state_proj(state)[:, None]
+
+    def suffix(self, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """(B, H, A), (B,) -> (B, 1 + H, D): the timestep token, then one token per noisy action step."""
+        actions = self.action_proj(noisy_actions) + self.action_step_embed
+        return torch.cat([self.timestep_embed(timesteps)[:, None], actions], dim=1)
+
+    def heads_from_hidden(self, hidden_states: tuple[torch.Tensor, ...], offset: int) -> torch.Tensor:
+        """Noise (B, H, A) from the LLM's hidden states (L + 1 of them, index l = layer l's output); the
+        action tokens start at ``offset`` in each."""
+        parts = []
+        for layer, group, head in zip(self.layers, self.groups, self.heads):
+            parts.append(head(hidden_states[layer][:, offset + group.start : offset + group.stop]))
+        return torch.cat(parts, dim=1)
+
+    def forward(self, prefix: torch.Tensor, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        """Predicted noise (B, H, A), one pass over prefix + suffix (training, and the uncached sampler)."""
+        sequence = torch.cat([prefix, self.suffix(noisy_actions, timesteps)], dim=1)
+        out = self.llm(inputs_embeds=sequence, output_hidden_states=True, use_cache=False)
+        return self.heads_from_hidden(out.hidden_states, prefix.shape[1] + 1)
+
+    def loss(self, prefix: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """DDPM noise-prediction MSE averaged over the H steps (and the valid ones of ``mask`` (B, H))."""
+        noise = torch.randn_like(actions)
+        timesteps = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (len(actions),), device=actions.device)
+        noisy = self.train_scheduler.add_noise(actions, noise, timesteps)
+        error = (self(prefix, noisy, timesteps) - noise).pow(2)
+        if mask is None:
+            return error.mean()
+        mask = mask[..., None].to(error)
+        return (error * mask).sum() / (mask.sum() * error.shape[-1]).clamp_min(1)
+
+    @torch.no_grad()
+    def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool = True) -> torch.Tensor:
+        """Actions (B, H, A) by DDIM from Gaussian noise. With ``use_cache`` the prefix runs once and each
+        denoising step runs only the 1 + H suffix tokens against its key/value cache."""
+        scheduler = self.sample_scheduler
+        scheduler.set_timesteps(self.inference_steps, device=prefix.device)
+        shape = (len(prefix), self.horizon, self.action_dim)
+        x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
+        x = x.to(device=prefix.device, dtype=prefix.dtype)
+        cache = None
+        if use_cache:
+            cache = DynamicCache(config=self.llm.config)
+            self.llm(inputs_embeds=prefix, cache=cache, use_cache=True)
+        for t in scheduler.timesteps:
+            timesteps = t.expand(len(prefix)).to(prefix.device)
+            if cache is None:
+                noise = self(prefix, x, timesteps)
+            else:
+                out = self.llm(inputs_embeds=self.suffix(x, timesteps), cache=cache, use_cache=True, output_hidden_states=True)
+                cache.crop(prefix.shape[1] - cache.get_seq_length())  # back to the prefix alone
+                noise = self.heads_from_hidden(out.hidden_states, 1)
+            x = scheduler.step(noise, t, x).prev_sample
+        return x

@@ -1,0 +1,244 @@
+"""The layer-wise VLA: layer selection, heads on their layers, DDPM/DDIM, the KV cache, pretrained LLaMA
+loading, and multi-task training with rollouts on real MetaWorld stores."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from lightning.pytorch import Trainer
+from lightning.pytorch.loggers import TensorBoardLogger
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from lift3dvla.callbacks import RolloutEvaluation
+from lift3dvla.data import ActionChunkDataModule
+from lift3dvla.data.collect import CollectConfig, collect
+from lift3dvla.evaluation import load_policy
+from lift3dvla.models import LiftedPointEncoder
+from lift3dvla.models.language import build_llm
+from lift3dvla.models.vla import LayerwiseActionModel, action_layers, step_groups
+from lift3dvla.training import LayerwiseVLA
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("reach", "button-press")
+
+
+def tiny_encoder(**kwargs) -> LiftedPointEncoder:
+    return LiftedPointEncoder(depth=1, num_groups=16, group_size=8, trainable="none", **kwargs)
+
+
+def tiny_vla(**kwargs) -> LayerwiseVLA:
+    defaults = dict(llm_layers=4, llm_width=64, llm_heads=4, num_action_layers=2, layer_stride=2, horizon=4, lr=1e-3)
+    return LayerwiseVLA(encoder=tiny_encoder(), **{**defaults, **kwargs})
+
+
+def tiny_action_model(num_layers=2, width=32, **kwargs) -> LayerwiseActionModel:
+    llm, _ = build_llm(None, num_layers, width, 2, None, 128)
+    return LayerwiseActionModel(llm, state_dim=4, action_dim=3, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def two_task_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("two_tasks")
+    collect(CollectConfig(tasks=TASKS, episodes=2, out=str(out), num_points=64, rgb=False))
+    return out
+
+
+def datamodule(store_dir, **kwargs) -> ActionChunkDataModule:
+    defaults = dict(batch_size=16, num_points=64, horizon=4, val_episodes=0.0, num_workers=0, balance_tasks=True)
+    return ActionChunkDataModule(str(store_dir), ",".join(TASKS), **{**defaults, **kwargs})
+
+
+@pytest.mark.parametrize(
+    "n, s, layers", [(4, 4, [20, 24, 28, 32]), (2, 4, [28, 32]), (1, 4, [32]), (1, 1, [32]), (4, 1, [29, 30, 31, 32])]
+)
+def test_action_layers_end_at_the_last_layer(n, s, layers):
+    assert action_layers(32, n, s) == layers
+
+
+def test_steps_split_into_consecutive_groups():
+    assert [list(g) for g in step_groups(8, 4)] == [[0, 1], [2, 3], [4, 5], [6, 7]]
+    assert [list(g) for g in step_groups(4, 1)] == [[0, 1, 2, 3]]
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(num_action_layers=3, layer_stride=2), "layer_stride \\* \\(num_action_layers - 1\\)"),  # 2 * 2 >= 4
+        (dict(num_action_layers=4, layer_stride=1, horizon=2), "num_action_layers=4 must be <= horizon=2"),
+        (dict(num_action_layers=2, layer_stride=1, horizon=3), "horizon=3 must be a multiple of num_action_layers=2"),
+        (dict(execute_steps=5), "execute_steps"),
+        (dict(point_dim=128), "point_dim=128 disagrees with the stage-1 encoder, which gives 192"),
+        (dict(num_point_tokens=64), "num_point_tokens=64 disagrees"),
+        (dict(llm_width=66, llm_heads=4), "llm_width=66 must be a multiple of llm_heads=4"),
+    ],
+)
+def test_bad_settings_fail_at_construction(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_vla(**kwargs)
+
+
+def test_heads_read_the_layers_they_claim():
+    torch.manual_seed(0)
+    model = tiny_action_model(num_layers=32, width=32, horizon=8, num_action_layers=4, layer_stride=4).eval()
+    assert model.layers == [20, 24, 28, 32]
+    prefix, noisy, t = torch.randn(2, 5, 32), torch.randn(2, 8, 3), torch.tensor([10, 60])
+    with torch.no_grad():
+        clean = model(prefix, noisy, t)
+        # Perturb the output of layer 24 (0-based module 23) for every token, before transformers records it.
+        hook = model.llm.layers[23].register_forward_hook(lambda m, i, o: o + torch.randn_like(o), prepend=True)
+        perturbed = model(prefix, noisy, t)
+        hook.remove()
+    changed = (perturbed - clean).abs().amax(dim=(0, 2))  # per step
+    assert torch.all(changed[0:2] == 0), "steps of layer 20 must not see layer 24"
+    assert torch.all(changed[2:] > 1e-4), "steps of layers 24, 28 and 32 must"
+
+
+def test_ddim_four_steps_returns_the_overfit_training_action():
+    torch.manual_seed(0)
+    torch.set_num_threads(1)  # this tiny model is overhead-bound; threads only add contention
+    model = tiny_action_model(horizon=4, num_action_layers=2, layer_stride=1)
+    assert list(model.sample_scheduler.config.items()) and model.inference_steps == 4
+    prefix, target = torch.randn(1, 6, 32), torch.rand(1, 4, 3) * 1.6 - 0.8
+
+    def error() -> float:
+        model.eval()
+        return torch.stack([(model.sample(prefix, torch.Generator().manual_seed(s)) - target).abs().mean() for s in range(4)]).mean().item()
+
+    before = error()
+    model.train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, 3e-3, total_steps=300)
+    for _ in range(300):  # one sample, 64 noise draws per step
+        loss = model.loss(prefix.expand(64, -1, -1), target.expand(64, -1, -1))
+        optimizer.zero_grad(), loss.backward(), optimizer.step(), schedule.step()
+    after = error()
+    assert before > 0.2 and after < 0.06, (before, after)
+
+
+def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once():
+    torch.manual_seed(0)
+    model = tiny_action_model(num_layers=4, horizon=4, num_action_layers=2, layer_stride=2).eval()
+    prefix = torch.randn(3, 20, 32)
+    lengths: list[int] = []
+    hook = model.llm.layers[0].register_forward_hook(lambda m, i, o: lengths.append(i[0].shape[1]))
+    cached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=True)
+    cached_lengths, lengths[:] = list(lengths), []
+    uncached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=False)
+    hook.remove()
+    torch.testing.assert_close(cached, uncached, atol=1e-5, rtol=1e-5)
+    assert cached_lengths == [20, 5, 5, 5, 5] and lengths == [25] * 4
+    assert cached.abs().max() <= 1.0  # samples stay in the normaliser's range
+
+
+def _save_tiny_llama(folder: Path, words: list[str]) -> None:
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
+
+    vocab = {w: i for i, w in enumerate(["<pad>", "<unk>", "</s>", *sorted(set(words))])}
+    backend = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.Whitespace()
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, pad_token="<pad>", unk_token="<unk>", eos_token="</s>")
+    config = LlamaConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=3,
+                         num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=256)
+    LlamaForCausalLM(config).save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+
+
+def test_a_saved_llama_loads_through_pretrained_path(tmp_path):
+    from transformers import LlamaForCausalLM
+
+    folder = tmp_path / "tiny-llama"
+    _save_tiny_llama(folder, "press the button from the front".split())
+    vla = LayerwiseVLA(encoder=tiny_encoder(), pretrained_path=str(folder), num_action_layers=3, layer_stride=1,
+                       horizon=3, state_dim=4, action_dim=4, max_instruction_tokens=8)
+    saved = LlamaForCausalLM.from_pretrained(folder).model.state_dict()
+    loaded = vla.head.llm.state_dict()
+    assert vla.head.llm.config.num_hidden_layers == 3 and vla.head.layers == [1, 2, 3]
+    assert all(torch.equal(saved[k], loaded[k]) for k in saved)
+    ids = vla.instruction_tokenizer(["press the button"])[0].tolist()
+    assert ids[:3] == [vla.instruction_tokenizer.tokenizer.convert_tokens_to_ids(w) for w in ("press", "the", "button")]
+    assert ids[3:] == [0] * 5  # padded with the tokenizer's pad id
+
+    for f in folder.glob("tokenizer*"):
+        f.unlink()
+    with pytest.raises(ValueError, match="pretrained_path .* has no tokenizer"):
+        LayerwiseVLA(encoder=tiny_encoder(), pretrained_path=str(folder), num_action_layers=1)
+    for f in folder.glob("*.safetensors"):
+        f.unlink()
+    with pytest.raises(ValueError, match="pretrained_path .* has no weights"):
+        LayerwiseVLA(encoder=tiny_encoder(), pretrained_path=str(folder), num_action_layers=1)
+
+
+def test_instruction_longer_than_the_context_fails_before_training(two_task_dir, tmp_path):
+    vla = tiny_vla(max_instruction_tokens=10)
+    trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
+    with pytest.raises(ValueError, match="longer than max_instruction_tokens=10"):
+        trainer.fit(vla, datamodule=datamodule(two_task_dir))
+    assert trainer.global_step == 0
+
+
+def test_multitask_fit_logs_rollouts_per_task_and_reloads(two_task_dir, tmp_path):
+    torch.manual_seed(0)
+    vla = tiny_vla()
+    callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=8, workers=1, run_at_fit_end=False)
+    trainer = Trainer(accelerator="cpu", max_epochs=1, limit_train_batches=4, log_every_n_steps=1, logger=TensorBoardLogger(tmp_path, name="tb"),
+                      enable_checkpointing=False, enable_progress_bar=False, callbacks=[callback])
+    trainer.fit(vla, datamodule=datamodule(two_task_dir))
+    scalars = set(EventAccumulator(str(tmp_path / "tb/version_0")).Reload().Tags()["scalars"])
+    assert {"train/loss", "rollout/success_mean", *(f"rollout/success/{t}" for t in TASKS)} <= scalars
+    assert vla.hparams.trained_tasks == list(TASKS)
+
+    path = tmp_path / "vla.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = load_policy(path)
+    dm = datamodule(two_task_dir)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    vla.eval(), vla.reset(), loaded.reset()
+    torch.testing.assert_close(loaded.predict_action_chunk(batch), vla.predict_action_chunk(batch))
+
+
+def test_vla_cpu_config_trains_and_evaluates_through_the_cli(two_task_dir, tmp_path):
+    config = yaml.safe_load((ROOT / "configs/policy/vla-cpu.yaml").read_text())
+    rollout = config["trainer"]["callbacks"][0]["init_args"]
+    rollout.update(episodes=1, max_steps=5, workers=1)
+    (tmp_path / "vla.yaml").write_text(yaml.safe_dump(config))
+    encoder = tmp_path / "encoder.pt"
+    tiny_encoder().save_export(encoder)
+    run = [sys.executable, "-m", "lift3dvla.cli"]
+    fit = [*run, "fit", "-c", str(tmp_path / "vla.yaml"), f"--model.init_args.encoder_path={encoder}",
+           "--model.init_args.llm_layers=2", "--model.init_args.llm_width=64", "--model.init_args.num_action_layers=1",
+           f"--data.init_args.data_dir={two_task_dir}", f"--data.init_args.tasks={','.join(TASKS)}",
+           "--data.init_args.num_points=64", "--data.init_args.num_workers=0", "--data.init_args.val_episodes=0",
+           "--trainer.max_steps=2", "--trainer.enable_progress_bar=false"]
+    result = subprocess.run(fit, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    ckpt = tmp_path / "runs/policy-vla-cpu/version_0/checkpoints/last.ckpt"
+    out = tmp_path / "eval.json"
+    result = subprocess.run([*run, "eval", "--ckpt", str(ckpt), "--episodes", "1", "--seeds", "0,1", "--max-steps", "5",
+                             "--workers", "0", "--out", str(out), "--no-progress"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert set(report["per_task"]) == set(TASKS) and len(report["per_episode"]) == 4
+
+
+def test_paper_config_names_fsdp_over_llama_layers():
+    from jsonargparse import ArgumentParser
+    from lightning.pytorch.strategies import FSDPStrategy, Strategy
+    from transformers.models.llama.modeling_llama import LlamaDecoderLayer
+
+    config = yaml.safe_load((ROOT / "configs/policy/vla-paper.yaml").read_text())
+    parser = ArgumentParser()
+    parser.add_argument("--strategy", type=Strategy)
+    strategy = parser.instantiate_classes(parser.parse_object({"strategy": config["trainer"]["strategy"]})).strategy
+    assert isinstance(strategy, FSDPStrategy)
+    assert LlamaDecoderLayer in strategy.kwargs["auto_wrap_policy"]._module_classes
+    model = config["model"]["init_args"]
+    assert (model["num_action_layers"], model["layer_stride"], model["horizon"], model["lr"]) == (4, 4, 4, 1e-4)
+    assert action_layers(32, model["num_action_layers"], model["layer_stride"]) == [20, 24, 28, 32]

@@ -3,8 +3,9 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# Debian libraries for headless MuJoCo rendering (OSMesa fallback, Mesa EGL on GPU machines).
-DEB_PACKAGES := libosmesa6 libegl1 libegl-mesa0 libgl1 libglfw3
+# Debian libraries for headless MuJoCo rendering (OSMesa fallback, Mesa EGL on GPU machines), and
+# PostgreSQL, whose server the sweep tests start on a free localhost port (multi-machine storages).
+DEB_PACKAGES := libosmesa6 libegl1 libegl-mesa0 libgl1 libglfw3 postgresql
 QUICKSTART_DIR ?= runs/quickstart
 
 .PHONY: install test test-all quickstart bench clean

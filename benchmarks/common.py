@@ -23,3 +23,17 @@ def median_ms(fn: Callable[[], object], repeats: int = 10, warmup: int = 2) -> f
 def report(result: dict) -> None:
     """Print the benchmark's result as one JSON object on the last line (floats rounded)."""
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()}))
+
+
+def preset_model_args(config: str, **overrides) -> dict:
+    """The ``model.init_args`` of a preset in ``configs/`` (so a benchmark measures what the preset trains),
+    with ``overrides``; paths to files the benchmark does not have are dropped."""
+    import os
+
+    import yaml
+
+    path = os.path.join(os.path.dirname(__file__), "..", "configs", config)
+    with open(path) as f:
+        args = dict(yaml.safe_load(f)["model"]["init_args"])
+    args.pop("encoder_path", None)
+    return {**args, **overrides}

@@ -28,7 +28,7 @@ import torch
 from lightning.pytorch import Trainer
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import median_ms, report  # noqa: E402
+from common import median_ms, preset_model_args, report  # noqa: E402
 
 from lift3dvla.data.normalize import Normalizer  # noqa: E402
 from lift3dvla.envs import ACTION_DIM, DEFAULT_CROP_BOX, STATE_DIM, MetaWorldPointCloudEnv  # noqa: E402
@@ -44,8 +44,8 @@ def build_policy(kind: str, task: str) -> SingleTaskPolicy | LayerwiseVLA:
     dims = {"state_dim": STATE_DIM, "action_dim": ACTION_DIM, "trained_tasks": [task], "env": ENV}
     if kind == "mlp":
         policy = SingleTaskPolicy(encoder=LiftedPointEncoder(lora_rank=2, trainable="lora"), **dims)
-    else:  # the sizes of configs/policy/vla-cpu.yaml
-        policy = LayerwiseVLA(encoder=LiftedPointEncoder(trainable="none"), num_action_layers=2, layer_stride=2, horizon=4, **dims)
+    else:
+        policy = LayerwiseVLA(**preset_model_args("policy/vla-cpu.yaml", encoder=LiftedPointEncoder(trainable="none"), **dims))
     policy.state_normalizer.load_state_dict(Normalizer.from_stats([-1.0] * STATE_DIM, [1.0] * STATE_DIM).state_dict())
     policy.action_normalizer.load_state_dict(Normalizer.from_stats([-1.0] * ACTION_DIM, [1.0] * ACTION_DIM).state_dict())
     return policy.eval()

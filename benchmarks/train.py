@@ -23,7 +23,7 @@ from lightning.pytorch import Callback, Trainer
 from lightning.pytorch.loggers import TensorBoardLogger
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import report  # noqa: E402
+from common import preset_model_args, report  # noqa: E402
 
 from lift3dvla.data import ActionChunkDataModule, GeometryDataModule  # noqa: E402
 from lift3dvla.models import LiftedPointEncoder  # noqa: E402
@@ -54,9 +54,9 @@ def collect_store(out: str, tasks: str) -> None:
 def build_module(stage: str, datamodule) -> GCMAE | LayerwiseVLA:
     if stage == "gcmae":
         return GCMAE()
-    # The CPU preset (configs/policy/vla-cpu.yaml) on a frozen CPU-size encoder.
-    return LayerwiseVLA(encoder=LiftedPointEncoder(trainable="none"), num_action_layers=2, layer_stride=2, horizon=4, lr=3e-4,
-                        state_dim=datamodule.state_normalizer.dim, action_dim=datamodule.action_normalizer.dim)
+    # The CPU preset on a frozen CPU-size encoder.
+    return LayerwiseVLA(**preset_model_args("policy/vla-cpu.yaml", encoder=LiftedPointEncoder(trainable="none"),
+                                            state_dim=datamodule.state_normalizer.dim, action_dim=datamodule.action_normalizer.dim))
 
 
 def build_datamodule(stage: str, data: str, tasks: str, batch: int, workers: int):

@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 R=${RESULTS_DIR:-runs/results}
 PYTHON=${PYTHON:-.venv/bin/python}
-TASKS=${RESULTS_TASKS:-button-press,drawer-open,reach,push-wall,hand-insert,shelf-place}
+TASKS=${RESULTS_TASKS:-hand-insert,shelf-place,push-wall,button-press,drawer-open,reach}  # hard tasks first
 CLI=("$PYTHON" -m lift3dvla.cli)
 log() { echo "== $(date +%H:%M:%S) $*"; }
 

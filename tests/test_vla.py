@@ -132,7 +132,7 @@ def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once():
     uncached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=False)
     hook.remove()
     torch.testing.assert_close(cached, uncached, atol=1e-5, rtol=1e-5)
-    assert cached_lengths == [20, 5, 5, 5, 5] and lengths == [25] * 4
+    assert cached_lengths == [25, 5, 5, 5] and lengths == [25] * 4  # the prefix ran once
     assert cached.abs().max() <= 1.0  # samples stay in the normaliser's range
 
 

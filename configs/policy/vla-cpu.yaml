@@ -1,5 +1,5 @@
 # Lift3D-VLA, multi-task, on a laptop-class CPU: the frozen stage-1 encoder's point tokens and the
-# instruction into a small LLaMA (8 layers, width 256, 4 heads, byte tokenizer) trained from scratch;
+# instruction into a small LLaMA (8 layers, width 128, 4 heads, byte tokenizer) trained from scratch;
 # 4-step action chunks denoised by layers 6 and 8 (n = 2, s = 2), DDPM 100 steps / DDIM 4 steps.
 #   lift3dvla collect --tasks button-press,drawer-open,reach,hand-insert --episodes 20 --out runs/data
 #   lift3dvla fit -c configs/policy/vla-cpu.yaml --model.init_args.encoder_path runs/gcmae-cpu/version_0/checkpoints/encoder.pt
@@ -8,9 +8,9 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 8
+  max_epochs: 2     # ~1000 steps of batch 16: about 20 minutes on a 2-core CPU for 4 tasks x 20 demonstrations
   log_every_n_steps: 10
-  check_val_every_n_epoch: 4
+  check_val_every_n_epoch: 1
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args:
@@ -19,7 +19,7 @@ trainer:
   callbacks:
     - class_path: lift3dvla.callbacks.RolloutEvaluation   # a cheap look during training; eval the final checkpoint
       init_args:
-        every_n_epochs: 4
+        every_n_epochs: 2
         episodes: 5
         workers: 2
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt every epoch: the multi-task protocol scores the final one
@@ -37,7 +37,7 @@ model:
     encoder_trainable: none
     pretrained_path: null   # null: a fresh small LLaMA from the sizes below
     llm_layers: 8
-    llm_width: 256
+    llm_width: 128   # 256 costs ~3x the time per step here (about 200 tokens a sample)
     llm_heads: 4
     llm_lora_rank: 0   # full fine-tuning, as the paper
     max_instruction_tokens: 72   # the longest MetaWorld instruction is 68 byte tokens with bos/eos
@@ -48,7 +48,7 @@ model:
     train_timesteps: 100
     inference_steps: 4
     use_cache: true
-    # From scratch at batch 32 a larger rate than the paper's 1e-4 (pretrained 7B LLM) is needed.
+    # From scratch at batch 16 a larger rate than the paper's 1e-4 (pretrained 7B LLM) is needed.
     lr: 3.0e-4
     weight_decay: 0.01
     warmup_fraction: 0.05
@@ -57,7 +57,7 @@ data:
   init_args:
     data_dir: runs/data
     tasks: button-press,drawer-open,reach,hand-insert
-    batch_size: 32
+    batch_size: 16
     num_workers: 1
     horizon: 4
     balance_tasks: true

@@ -5,4 +5,13 @@ from lift3dvla.callbacks.point_views import PointCloudViews
 from lift3dvla.callbacks.rollout import RolloutEvaluation
 from lift3dvla.callbacks.throughput import Throughput
 
-__all__ = ["EncoderExport", "PointCloudViews", "RolloutEvaluation", "Throughput"]
+__all__ = ["EncoderExport", "OptunaPruning", "PointCloudViews", "RolloutEvaluation", "Throughput"]
+
+
+def __getattr__(name: str):
+    # Imported on demand: only sweep trials need Optuna (``--trainer.callbacks+=lift3dvla.callbacks.OptunaPruning``).
+    if name == "OptunaPruning":
+        from lift3dvla.callbacks.optuna_pruning import OptunaPruning
+
+        return OptunaPruning
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,7 +1,8 @@
 """The ``lift3dvla`` console script.
 
 ``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (configs, ``--print_config``,
-dotted overrides); ``collect``, ``eval`` and ``sweep`` are ours, each a module with ``main(argv)``.
+dotted overrides); ``collect``, ``eval``, ``sweep`` and ``sweep-report`` are ours, each a function
+``main(argv)`` (``module:function`` names another one).
 """
 
 from __future__ import annotations
@@ -10,11 +11,12 @@ import importlib
 import sys
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
-# subcommand -> module with ``main(argv: list[str]) -> int``; commands not built yet say so.
+# subcommand -> "module" with ``main(argv: list[str]) -> int`` (or "module:function"); None: not built yet.
 OWN_COMMANDS = {
     "collect": "lift3dvla.cli.collect",
     "eval": "lift3dvla.cli.eval",
-    "sweep": None,
+    "sweep": "lift3dvla.cli.sweep",
+    "sweep-report": "lift3dvla.cli.sweep:report_main",
 }
 
 USAGE = f"""usage: lift3dvla <command> [options]
@@ -23,7 +25,8 @@ commands:
   {', '.join(LIGHTNING_COMMANDS):<28} train / evaluate with LightningCLI: lift3dvla fit -c config.yaml
   collect                      record MetaWorld demonstrations with point clouds
   eval                         roll out a policy checkpoint in MetaWorld, write eval.json
-  sweep                        run an Optuna sweep file (not available yet)
+  sweep                        run an Optuna sweep file (sweeps/*.yaml): trials of pretrain / finetune / eval
+  sweep-report                 a sweep's mean and std per point beside the paper's numbers, as CSV
 
 `lift3dvla <command> --help` shows the command's options."""
 
@@ -47,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:
         print(f"lift3dvla: command {command!r} is not available in this version yet", file=sys.stderr)
         return 2
-    return int(importlib.import_module(module).main(rest) or 0)
+    module, _, function = module.partition(":")
+    return int(getattr(importlib.import_module(module), function or "main")(rest) or 0)
 
 

@@ -129,7 +129,7 @@ class LayerwiseActionModel(nn.Module):
         return torch.cat(parts, dim=1)
 
     def forward(self, prefix: torch.Tensor, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        """Predicted noise (B, H, A), one pass over prefix + suffix (training, and the uncached sampler)."""
+        """Predicted noise (B, H, A), one pass over prefix + suffix."""
         sequence = torch.cat([prefix, self.suffix(noisy_actions, timesteps)], dim=1)
         out = self.llm(inputs_embeds=sequence, output_hidden_states=True, use_cache=False)
         return self.heads_from_hidden(out.hidden_states, prefix.shape[1] + 1)
@@ -147,24 +147,25 @@ class LayerwiseActionModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool = True) -> torch.Tensor:
-        """Actions (B, H, A) by DDIM from Gaussian noise. With ``use_cache`` the prefix runs once and each
-        denoising step runs only the 1 + H suffix tokens against its key/value cache."""
+        """Actions (B, H, A) by DDIM from Gaussian noise.
+
+        With ``use_cache`` the first step runs the whole sequence once and keeps the prefix's key/value
+        cache; every later step runs only the 1 + H suffix tokens against it (the prefix is causal, so
+        its keys and values do not depend on the suffix)."""
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(self.inference_steps, device=prefix.device)
         shape = (len(prefix), self.horizon, self.action_dim)
         x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
         x = x.to(device=prefix.device, dtype=prefix.dtype)
-        cache = None
-        if use_cache:
-            cache = DynamicCache(config=self.llm.config)
-            self.llm(inputs_embeds=prefix, cache=cache, use_cache=True)
-        for t in scheduler.timesteps:
+        cache = DynamicCache(config=self.llm.config) if use_cache else None
+        for step, t in enumerate(scheduler.timesteps):
             timesteps = t.expand(len(prefix)).to(prefix.device)
-            if cache is None:
-                noise = self(prefix, x, timesteps)
+            if cache is None or step == 0:
+                sequence, offset = torch.cat([prefix, self.suffix(x, timesteps)], dim=1), prefix.shape[1] + 1
             else:
-                out = self.llm(inputs_embeds=self.suffix(x, timesteps), cache=cache, use_cache=True, output_hidden_states=True)
+                sequence, offset = self.suffix(x, timesteps), 1
+            out = self.llm(inputs_embeds=sequence, cache=cache, use_cache=cache is not None, output_hidden_states=True)
+            if cache is not None:
                 cache.crop(prefix.shape[1] - cache.get_seq_length())  # back to the prefix alone
-                noise = self.heads_from_hidden(out.hidden_states, 1)
-            x = scheduler.step(noise, t, x).prev_sample
+            x = scheduler.step(self.heads_from_hidden(out.hidden_states, offset), t, x).prev_sample
         return x

@@ -55,7 +55,7 @@ class LayerwiseVLA(DemonstrationPolicy):
         llm_heads: int = 4,
         llm_intermediate: int | None = None,
         llm_lora_rank: int = 0,
-        max_instruction_tokens: int = 96,
+        max_instruction_tokens: int = 72,
         num_action_layers: int = 4,
         layer_stride: int = 2,
         horizon: int = 4,

@@ -1,0 +1,148 @@
+"""``lift3dvla sweep`` and ``lift3dvla sweep-report``.
+
+    lift3dvla sweep sweeps/mask_ratio.yaml [--storage URL] [--n-trials N] [--workers N] [--preset cpu] [--dry-run]
+    lift3dvla sweep-report STUDY [--storage URL] [--out results.csv]
+
+The default storage is the SQLite file ``runs/sweeps/optuna.db``; with ``postgresql://...`` workers on
+many machines share one study. Each trial logs to ``runs/sweeps/<study>/trial_<n>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from lift3dvla.sweeps import SweepError, load_sweep
+
+log = logging.getLogger("lift3dvla.sweeps")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lift3dvla sweep", description="Run an Optuna sweep file.")
+    parser.add_argument("sweep", help="sweep file, e.g. sweeps/mask_ratio.yaml")
+    parser.add_argument("--storage", default=None, help="Optuna storage URL (default: sqlite:///<runs-dir>/optuna.db)")
+    parser.add_argument("--runs-dir", default="runs/sweeps", help="trial logs go to <runs-dir>/<study>/trial_<n> (default runs/sweeps)")
+    parser.add_argument("--preset", default=None, help="cpu or paper: which base configs (default: the file's preset)")
+    parser.add_argument("--study", default=None, help="study name (default: the file's `study`, else <file stem>-<preset>)")
+    parser.add_argument("--n-trials", type=int, default=None, help="start at most N trials in this run (default: until done)")
+    parser.add_argument("--workers", type=int, default=1, help="trials run at once by this process (default 1)")
+    parser.add_argument("--heartbeat", type=int, default=30, help="seconds between a running trial's heartbeats; "
+                        "a trial silent for 3 beats (a killed sweep) is failed and its point rerun (default 30)")
+    parser.add_argument("--dry-run", action="store_true", help="check everything and print the trials, run nothing")
+    return parser
+
+
+def _setup_logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout, force=True)
+    for noisy in ("optuna", "lightning", "lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def dry_run(sweep, points) -> None:
+    from lift3dvla.sweeps.runner import grid_cells
+    from lift3dvla.sweeps.stages import eval_args, fit_args
+
+    print(f"sweep {sweep.path}: study {sweep.study!r}, preset {sweep.preset}, sampler {sweep.sampler['name']}, "
+          f"objective {sweep.direction} {sweep.metric}")
+    if sweep.sampler["name"] == "tpe":
+        print(f"{sweep.sampler.get('n_trials', 20)} TPE trials over: " + ", ".join(
+            f"{p.name} ({p.stage}.{p.key}: {p.grid or [p.low, p.high]}{' log' if p.log else ''})" for p in sweep.space))
+        cells = [(points[0], sweep.seeds[0])]
+        print("an example trial:")
+    else:
+        cells = grid_cells(sweep)
+        print(f"{len(cells)} trials ({len(points)} points x {len(sweep.seeds)} seeds):")
+    numbers = {}
+    for n, (point, seed) in enumerate(cells):
+        numbers.setdefault(point.label, []).append((n, seed))
+    for point in points:
+        trials = ", ".join(f"trial {n} seed {seed}" for n, seed in numbers.get(point.label, []))
+        print(f"  point {point.label} (paper: {sweep.paper.get(point.label, '-')}): {trials}")
+        n, seed = numbers[point.label][0]
+        encoder = "<pretrain>/checkpoints/encoder.pt" if "pretrain" in point.stages else None
+        for stage in point.stages:
+            if stage == "evaluate":
+                args = eval_args(sweep, point, "<finetune>/checkpoints/last.ckpt", f"<trial_{n}>/eval.json")
+            else:
+                args = fit_args(sweep, point, stage, seed=seed, save_dir=f"runs/sweeps/{sweep.study}", trial=n,
+                                trial_id=n, encoder=encoder)
+            print(f"    {stage}: lift3dvla {' '.join(args)}")
+
+
+def main(argv: list[str]) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.workers < 1 or (args.n_trials is not None and args.n_trials < 1) or args.heartbeat < 1:
+        parser.error("--workers, --n-trials and --heartbeat must be >= 1")
+    _setup_logging()
+    try:
+        sweep = load_sweep(args.sweep, args.preset, args.study)
+        from lift3dvla.sweeps.storage import build_pruner
+        from lift3dvla.sweeps.validate import validate
+
+        build_pruner(sweep.pruner)
+        points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
+        validate(sweep, points)
+        if args.dry_run:
+            dry_run(sweep, points)
+            return 0
+        from lift3dvla.sweeps.runner import Run, run_sweep
+        from lift3dvla.sweeps.storage import default_storage, open_storage, open_study, redact
+
+        runs_dir = Path(args.runs_dir)
+        url = args.storage or default_storage(runs_dir)
+        storage = open_storage(url, heartbeat=args.heartbeat)
+        study = open_study(sweep, storage)
+    except SweepError as error:
+        print(f"lift3dvla sweep: {error}", file=sys.stderr)
+        return 2
+    run = Run(sweep, study, storage, storage.url, runs_dir / sweep.study, max_trials=args.n_trials)
+    log.info("study %r in %s: %s", sweep.study, redact(url), f"{len(points) * len(sweep.seeds)} grid trials"
+             if sweep.sampler["name"] == "grid" else f"{sweep.sampler.get('n_trials', 20)} TPE trials")
+    counts = run_sweep(run, args.workers)
+    states = [t.state.name for t in study.get_trials(deepcopy=False)]
+    log.info("this run: %s; study: %s", _counts(counts) or "nothing to do",
+             _counts({s: states.count(s) for s in sorted(set(states))}))
+    log.info("report: lift3dvla sweep-report %s --storage %s --out results.csv", sweep.study, redact(url))
+    return 0
+
+
+def _counts(counts: dict) -> str:
+    return ", ".join(f"{n} {state.lower()}" for state, n in counts.items())
+
+
+def _example_point(sweep):
+    """A point of a TPE space (the middle of each range) to validate the overrides with."""
+    params = {}
+    for p in sweep.space:
+        if p.grid:
+            params[p.name] = p.grid[0]
+        else:
+            mid = (p.low * p.high) ** 0.5 if p.log else (p.low + p.high) / 2
+            params[p.name] = int(round(mid)) if p.type == "int" else mid
+    return sweep.point(params)
+
+
+def report_main(argv: list[str]) -> int:
+    from lift3dvla.sweeps.report import format_table, load_study, summarize, write_csv
+    from lift3dvla.sweeps.storage import default_storage
+
+    parser = argparse.ArgumentParser(prog="lift3dvla sweep-report",
+                                     description="Mean and std across seeds per point, beside the paper's numbers.")
+    parser.add_argument("study", help="study name (printed by lift3dvla sweep, e.g. mask_ratio-cpu)")
+    parser.add_argument("--storage", default=default_storage(), help="Optuna storage URL (default sqlite:///runs/sweeps/optuna.db)")
+    parser.add_argument("--out", default=None, help="write the rows as CSV here")
+    args = parser.parse_args(argv)
+    try:
+        rows = summarize(load_study(args.study, args.storage))
+    except SweepError as error:
+        print(f"lift3dvla sweep-report: {error}", file=sys.stderr)
+        return 2
+    print(f"study {args.study} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success)")
+    print(format_table(rows))
+    if args.out:
+        write_csv(rows, args.out)
+        print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,190 @@
+"""The sweep runner: workers claim (point, seed) cells one at a time under the claim lock, run the
+cell's stages in subprocesses and record the outcome as an Optuna trial.
+
+A cell is done once it has a COMPLETE or PRUNED trial, and taken while it has a RUNNING one whose
+heartbeat is fresh; a trial left RUNNING by a killed sweep goes stale after three missed beats, is
+failed, and its cell runs again. A cell that failed in this run is not retried in it (the study goes
+on); a rerun of the command retries it once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import optuna
+from optuna.trial import TrialState
+
+from lift3dvla.sweeps.spec import Param, Point, Sweep
+from lift3dvla.sweeps.stages import StageFailed, run_trial_stages
+from lift3dvla.sweeps.storage import claim_lock
+
+log = logging.getLogger(__name__)
+TAKEN = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.WAITING)
+
+
+def cell_key(params: dict) -> str:
+    return json.dumps(params, sort_keys=True)
+
+
+def grid_cells(sweep: Sweep) -> list[tuple[Point, int]]:
+    return [(point, seed) for point in sweep.grid_points() for seed in sweep.seeds]
+
+
+@dataclass
+class Run:
+    """One invocation of ``lift3dvla sweep``: its workers share the budget and the run id."""
+
+    sweep: Sweep
+    study: optuna.Study
+    storage: optuna.storages.RDBStorage
+    storage_url: str
+    save_dir: Path
+    max_trials: int | None = None
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    started: int = 0
+    counts: dict = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def _take_budget(self) -> bool:
+        with self._lock:
+            if self.max_trials is not None and self.started >= self.max_trials:
+                return False
+            self.started += 1
+            return True
+
+    def _give_back(self) -> None:
+        with self._lock:
+            self.started -= 1
+
+    def _count(self, state: str) -> None:
+        with self._lock:
+            self.counts[state] = self.counts.get(state, 0) + 1
+
+    def _claim(self) -> tuple[optuna.Trial, Point, int] | str:
+        """A new trial for the next free cell, or "wait" (cells run elsewhere) / "done"."""
+        with claim_lock(self.storage, self.sweep.study):
+            optuna.storages.fail_stale_trials(self.study)
+            trials = self.study.get_trials(deepcopy=False)
+            mine = lambda t: t.user_attrs.get("run") == self.run_id  # noqa: E731
+            if self.sweep.sampler["name"] == "tpe":
+                budget = int(self.sweep.sampler.get("n_trials", 20))
+                if sum(t.state in TAKEN or mine(t) for t in trials) >= budget:
+                    return "done"
+                trial = self.study.ask()
+                params = {p.name: _suggest(trial, p) for p in self.sweep.space}
+                point, seed = self.sweep.point(params), self.sweep.seeds[0]
+                self._mark(trial, point, seed)
+                return trial, point, seed
+            for _ in range(sum(t.state == TrialState.WAITING for t in trials)):
+                # Queued by a sweep killed between enqueue and ask: retire it, so no later ask pops a taken cell.
+                self.study.tell(self.study.ask(), state=TrialState.FAIL)
+            by_cell: dict[str, list] = {}
+            for t in trials:
+                by_cell.setdefault(t.user_attrs.get("cell"), []).append(t)
+            running = False
+            for point, seed in grid_cells(self.sweep):
+                previous = by_cell.get(cell_key({**point.params, "seed": seed}), [])
+                running |= any(t.state == TrialState.RUNNING for t in previous)
+                if any(t.state in TAKEN or (t.state == TrialState.FAIL and mine(t)) for t in previous):
+                    continue
+                self.study.enqueue_trial({**point.params, "seed": seed})
+                trial = self.study.ask()  # pops the queue while the lock is held; suggestions return its params
+                point = self.sweep.point({p.name: _suggest(trial, p) for p in self.sweep.space})
+                seed = trial.suggest_categorical("seed", list(self.sweep.seeds))
+                self._mark(trial, point, seed)
+                return trial, point, seed
+            return "wait" if running else "done"
+
+    def _mark(self, trial: optuna.Trial, point: Point, seed: int) -> None:
+        self.storage.record_heartbeat(trial._trial_id)
+        for key, value in {"cell": cell_key({**point.params, "seed": seed}), "point": point.label, "seed": seed,
+                           "run": self.run_id, "log_dir": str((self.save_dir / f"trial_{trial.number}").resolve())}.items():
+            trial.set_user_attr(key, value)
+
+    def worker(self, name: str) -> None:
+        beat = self.storage.heartbeat_interval
+        while self._take_budget():
+            claim = self._claim()
+            if claim == "done":
+                self._give_back()
+                return
+            if claim == "wait":
+                self._give_back()
+                log.info("[%s] every free point is running in another worker; waiting", name)
+                time.sleep(beat)
+                continue
+            self._run(name, *claim)
+
+    def _run(self, name: str, trial: optuna.Trial, point: Point, seed: int) -> None:
+        trial_dir = self.save_dir / f"trial_{trial.number}"
+        if trial_dir.exists():  # left by a deleted study of the same name
+            shutil.rmtree(trial_dir)
+        prefix = f"[{name}] trial {trial.number} {', '.join(f'{k}={v}' for k, v in point.params.items())} seed {seed}"
+        stop = threading.Event()
+        beats = threading.Thread(target=_heartbeat, args=(self.storage, trial._trial_id, stop), daemon=True)
+        beats.start()
+        start = time.time()
+        value, metrics, commands = None, {}, {}
+        info = {"metrics": metrics, "config": commands}
+        try:
+            run_trial_stages(self.sweep, point, seed, save_dir=self.save_dir, trial=trial.number, trial_id=trial._trial_id,
+                             storage=self.storage_url, metrics=metrics, commands=commands,
+                             on_stage=lambda stage: log.info("%s: %s", prefix, stage))
+            value = next((m[self.sweep.metric] for m in reversed(list(metrics.values())) if self.sweep.metric in m), None)
+            if value is None:
+                raise RuntimeError(f"no stage logged the objective {self.sweep.metric!r}; logged: "
+                                   f"{sorted({k for m in metrics.values() for k in m})}")
+            state = TrialState.COMPLETE
+        except Exception as error:  # a failed trial is recorded and the study goes on
+            pruned = self.storage.get_trial_user_attrs(trial._trial_id).get("pruned_at_epoch")
+            state = TrialState.PRUNED if isinstance(error, StageFailed) and pruned is not None else TrialState.FAIL
+            info["error"] = f"pruned at epoch {pruned}" if state == TrialState.PRUNED else str(error)
+        finally:
+            stop.set()
+        for key, item in info.items():
+            trial.set_user_attr(key, item)
+        try:
+            self.study.tell(trial, value, state=state)
+        except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as error:
+            log.warning("%s: could not record the result (%s)", prefix, error)
+        self._count(state.name)
+        trial_dir.mkdir(parents=True, exist_ok=True)
+        (trial_dir / "trial.json").write_text(json.dumps(
+            {"number": trial.number, "state": state.name, "value": value, "params": point.params, "seed": seed, **info}, indent=2))
+        outcome = f"{self.sweep.metric} = {value:.4g}" if value is not None else info.get("error", "").splitlines()[0]
+        log.info("%s: %s in %.0f s, %s", prefix, state.name, time.time() - start, outcome)
+
+
+def _suggest(trial: optuna.Trial, p: Param) -> object:
+    """The param's value: a fixed (enqueued) grid value, or TPE's sample."""
+    if p.choices is not None or p.values is not None:
+        return trial.suggest_categorical(p.name, p.grid)
+    if p.type == "int":
+        return trial.suggest_int(p.name, int(p.low), int(p.high), log=p.log)
+    return trial.suggest_float(p.name, p.low, p.high, log=p.log)
+
+
+def _heartbeat(storage: optuna.storages.RDBStorage, trial_id: int, stop: threading.Event) -> None:
+    while not stop.wait(storage.heartbeat_interval):
+        try:
+            storage.record_heartbeat(trial_id)
+        except Exception as error:  # a database hiccup must not kill the trial; the next beat retries
+            log.warning("heartbeat of trial %d failed: %s", trial_id, error)
+
+
+def run_sweep(run: Run, workers: int = 1) -> dict:
+    """Run workers until the grid (or TPE budget, or ``max_trials``) is done; return state counts."""
+    threads = [threading.Thread(target=run.worker, args=(f"w{i}",), daemon=True) for i in range(1, workers)]
+    for thread in threads:
+        thread.start()
+    run.worker("w0")
+    for thread in threads:
+        thread.join()
+    return dict(run.counts)

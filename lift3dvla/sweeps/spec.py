@@ -1,0 +1,275 @@
+"""Sweep files: parsing and checking of ``sweeps/*.yaml``, and the grid points they define.
+
+A sweep file names its base configs per ``preset``, the ``stages`` a trial runs, a search ``space`` of
+config overrides, ``seeds`` per point, the ``objective``, the ``sampler`` and the ``pruner``. Every
+key is checked here, so a typo fails with the file's field and the allowed names before any trial
+runs; that the overrides are real config fields is checked by ``lift3dvla.sweeps.validate``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+STAGES = ("pretrain", "finetune", "evaluate")
+FIT_STAGES = ("pretrain", "finetune")
+SAMPLERS = ("grid", "tpe")
+TOP_KEYS = ("study", "description", "preset", "presets", "stages", "overrides", "space", "seeds",
+            "objective", "sampler", "pruner", "paper", "plot")
+PRESET_KEYS = ("pretrain", "finetune", "evaluate", "overrides")
+PARAM_KEYS = ("stage", "key", "values", "labels", "low", "high", "log", "type", "choices")
+CHOICE_KEYS = ("stages", *STAGES, "presets")
+PLOTS = ("curve", "bars", "table")
+
+
+class SweepError(ValueError):
+    """A sweep file, storage or study that cannot be run; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class Point:
+    """One point of the search space: its Optuna params, a label, the stages and their overrides."""
+
+    label: str
+    params: dict[str, Any]
+    stages: tuple[str, ...]
+    overrides: dict[str, list[tuple[str, Any]]]  # stage -> [(dotted config key or eval option, value)]
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    stage: str | None = None
+    key: str | None = None
+    values: list | None = None  # a grid over config values, or categorical for TPE
+    labels: list | None = None  # names of ``values`` (the Optuna param, report, ``paper`` keys)
+    low: float | None = None    # a range, TPE only
+    high: float | None = None
+    log: bool = False
+    type: str = "float"
+    choices: dict[str, dict] | None = None  # named variants: {label: {stages?, <stage>: {key: value}, presets?}}
+
+    @property
+    def grid(self) -> list:
+        """The Optuna values of this parameter on a grid (labels where given)."""
+        if self.choices is not None:
+            return list(self.choices)
+        return list(self.labels if self.labels is not None else self.values or [])
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A sweep file resolved for one preset."""
+
+    path: str
+    study: str
+    preset: str
+    configs: dict[str, list[str]]           # fit stage -> config files (-c, in order)
+    evaluate: dict[str, Any]                # lift3dvla eval options
+    stages: tuple[str, ...]
+    overrides: dict[str, dict[str, Any]]    # fixed overrides per stage (preset's after the file's)
+    space: tuple[Param, ...]
+    seeds: tuple[int, ...]
+    metric: str
+    direction: str
+    sampler: dict[str, Any]
+    pruner: dict[str, Any] | None
+    paper: dict[str, Any] = field(default_factory=dict)
+    description: str = ""
+    plot: str = "bars"
+
+    def definition(self) -> dict:
+        """What makes two runs the same study (stored with it; report metadata left out)."""
+        return json.loads(json.dumps({
+            "preset": self.preset, "configs": self.configs, "evaluate": self.evaluate, "stages": list(self.stages),
+            "overrides": self.overrides, "space": [p.__dict__ for p in self.space], "seeds": list(self.seeds),
+            "metric": self.metric, "direction": self.direction, "sampler": self.sampler, "pruner": self.pruner,
+        }, default=str))
+
+    def point(self, params: dict[str, Any]) -> Point:
+        """The point of the given Optuna params (seed excluded)."""
+        stages, overrides = self.stages, {s: list(self.overrides.get(s, {}).items()) for s in STAGES}
+        for p in self.space:
+            value = params[p.name]
+            if p.choices is not None:
+                choice = p.choices[value]
+                stages = tuple(choice.get("stages", stages))
+                for stage in STAGES:
+                    overrides[stage] += list((choice.get(stage) or {}).items())
+            else:
+                if p.labels is not None:
+                    value = p.values[p.labels.index(value)]
+                overrides[p.stage].append((p.key, value))
+        return Point(point_label(params), dict(params), stages, {s: overrides[s] for s in stages})
+
+    def grid_points(self) -> list[Point]:
+        return [self.point(params) for params in grid_params(self.space)]
+
+
+def grid_params(space: tuple[Param, ...] | list[Param]) -> list[dict[str, Any]]:
+    """Every combination of the parameters' grid values, in file order."""
+    names = [p.name for p in space]
+    return [dict(zip(names, combo)) for combo in itertools.product(*(p.grid for p in space))]
+
+
+def point_label(params: dict[str, Any]) -> str:
+    """``0.6`` for one parameter, ``layers=2,stride=4`` for several (the keys of ``paper``)."""
+    def text(value: Any) -> str:
+        return value if isinstance(value, str) else json.dumps(value)
+
+    if len(params) == 1:
+        return text(next(iter(params.values())))
+    return ",".join(f"{k}={text(v)}" for k, v in params.items())
+
+
+def _mapping(where: str, mapping: Any) -> dict:
+    if not isinstance(mapping, dict):
+        raise SweepError(f"{where} must be a mapping, got {type(mapping).__name__}: {mapping!r}")
+    return mapping
+
+
+def _check_keys(where: str, mapping: Any, allowed: tuple[str, ...]) -> dict:
+    _mapping(where, mapping)
+    unknown = [k for k in mapping if k not in allowed]
+    if unknown:
+        raise SweepError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; allowed: {', '.join(allowed)}")
+    return mapping
+
+
+def _stages(where: str, stages: Any) -> tuple[str, ...]:
+    if not isinstance(stages, list) or not stages or any(s not in STAGES for s in stages):
+        raise SweepError(f"{where} must be a non-empty list of {', '.join(STAGES)}; got {stages!r}")
+    order = [s for s in STAGES if s in stages]
+    if list(stages) != order or len(set(stages)) != len(stages):
+        raise SweepError(f"{where} must list stages once each, in the order {' -> '.join(STAGES)}; got {stages!r}")
+    if "evaluate" in stages and "finetune" not in stages:
+        raise SweepError(f"{where}: 'evaluate' rolls out the fine-tuned policy, so it needs 'finetune'; got {stages!r}")
+    return tuple(stages)
+
+
+def _stage_overrides(where: str, mapping: Any) -> dict[str, dict[str, Any]]:
+    mapping = _check_keys(where, mapping or {}, STAGES)
+    return {stage: dict(_mapping(f"{where}.{stage}", value or {})) for stage, value in mapping.items()}
+
+
+def _param(name: str, raw: Any, preset: str, sampler: str) -> Param:
+    where = f"space.{name}"
+    raw = dict(_check_keys(where, raw, PARAM_KEYS))
+    if "choices" in raw:
+        extra = [k for k in raw if k != "choices"]
+        if extra:
+            raise SweepError(f"{where}: 'choices' stands alone (each choice holds its overrides); remove {', '.join(extra)}")
+        choices = _mapping(f"{where}.choices", raw["choices"])
+        if not choices:
+            raise SweepError(f"{where}.choices is empty: give at least one named variant")
+        resolved = {}
+        for label, choice in choices.items():
+            choice = dict(_check_keys(f"{where}.choices.{label}", choice or {}, CHOICE_KEYS))
+            if "stages" in choice:
+                choice["stages"] = list(_stages(f"{where}.choices.{label}.stages", choice["stages"]))
+            for stage in STAGES:
+                choice[stage] = dict(_mapping(f"{where}.choices.{label}.{stage}", choice.get(stage) or {}))
+            # A choice's extra overrides under the chosen preset (e.g. the paper's CLIP weights), after its own.
+            extra = _mapping(f"{where}.choices.{label}.presets", choice.pop("presets", None) or {}).get(preset) or {}
+            for stage, overrides in _stage_overrides(f"{where}.choices.{label}.presets.{preset}", extra).items():
+                choice[stage].update(overrides)
+            resolved[str(label)] = choice
+        return Param(name, choices=resolved)
+    if raw.get("stage") not in STAGES or not isinstance(raw.get("key"), str):
+        raise SweepError(f"{where} needs 'stage' (one of {', '.join(STAGES)}) and 'key' (a dotted config field), "
+                         f"or 'choices'; got stage={raw.get('stage')!r}, key={raw.get('key')!r}")
+    values = raw.get("values")
+    if isinstance(values, dict):  # values per preset
+        if preset not in values:
+            raise SweepError(f"{where}.values has no entry for preset {preset!r}; it has {', '.join(values)}")
+        values = values[preset]
+    if values is None:
+        if sampler == "grid" or "low" not in raw or "high" not in raw:
+            raise SweepError(f"{where} needs 'values' (a list){'' if sampler == 'grid' else ' or low and high'}")
+        if raw.get("type", "float") not in ("float", "int"):
+            raise SweepError(f"{where}.type must be float or int, got {raw['type']!r}")
+        if not raw["low"] < raw["high"]:
+            raise SweepError(f"{where}: low={raw['low']} must be below high={raw['high']}")
+        return Param(name, raw["stage"], raw["key"], low=float(raw["low"]), high=float(raw["high"]),
+                     log=bool(raw.get("log", False)), type=raw.get("type", "float"))
+    if not isinstance(values, list) or not values:
+        raise SweepError(f"{where}.values is empty: an empty grid runs nothing; give at least one value")
+    labels = raw.get("labels")
+    if labels is not None and (not isinstance(labels, list) or len(labels) != len(values) or len(set(map(str, labels))) != len(labels)):
+        raise SweepError(f"{where}.labels must be a list of {len(values)} distinct names, one per value; got {labels!r}")
+    return Param(name, raw["stage"], raw["key"], values=list(values), labels=labels)
+
+
+def load_sweep(path: str | Path, preset: str | None = None, study: str | None = None) -> Sweep:
+    """Read and check a sweep file; ``preset`` / ``study`` override the file's."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"sweep file {path} not found")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise SweepError(f"{path} is not valid YAML: {error}") from None
+    raw = _check_keys(str(path), raw, TOP_KEYS)
+    presets = _mapping("presets", raw.get("presets") or {})
+    preset = preset or raw.get("preset")
+    if preset not in presets:
+        raise SweepError(f"preset {preset!r} is not in the file's presets: {', '.join(presets) or '(none)'}")
+    chosen = _check_keys(f"presets.{preset}", presets[preset] or {}, PRESET_KEYS)
+    stages = _stages("stages", raw.get("stages"))
+    sampler = raw.get("sampler", "grid")
+    sampler = dict(sampler) if isinstance(sampler, dict) else {"name": sampler}
+    if sampler.get("name") not in SAMPLERS:
+        raise SweepError(f"sampler must be one of {', '.join(SAMPLERS)} (or {{name: tpe, n_trials: N, seed: S}}); got {raw.get('sampler')!r}")
+    _check_keys("sampler", sampler, ("name",) if sampler["name"] == "grid" else ("name", "n_trials", "seed", "n_startup_trials"))
+    space = raw.get("space")
+    if not isinstance(space, dict) or not space:
+        raise SweepError("space is empty: give at least one parameter (an empty grid runs nothing)")
+    params = tuple(_param(str(name), value, preset, sampler["name"]) for name, value in space.items())
+    if "seed" in space:
+        raise SweepError("space: 'seed' is reserved (it is the seeds-per-point axis); rename the parameter")
+    seeds = raw.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise SweepError(f"seeds must be a non-empty list of distinct integers >= 0; got {seeds!r}")
+    if sampler["name"] == "tpe" and len(seeds) != 1:
+        raise SweepError(f"sampler tpe runs each sampled point once: give one seed, got {seeds!r}")
+    objective = _check_keys("objective", raw.get("objective") or {}, ("metric", "direction"))
+    direction = objective.get("direction", "maximize")
+    if direction not in ("maximize", "minimize") or not isinstance(objective.get("metric"), str):
+        raise SweepError(f"objective needs metric (a logged scalar) and direction maximize|minimize; got {objective!r}")
+    configs = {}
+    for stage in FIT_STAGES:
+        files = chosen.get(stage)
+        files = [files] if isinstance(files, str) else files
+        if stage in _possible_stages(params, stages) and not files:
+            raise SweepError(f"presets.{preset}.{stage} must name the base config file(s) of the {stage} stage")
+        configs[stage] = list(files or [])
+    overrides = _stage_overrides("overrides", raw.get("overrides"))
+    for stage, extra in _stage_overrides(f"presets.{preset}.overrides", chosen.get("overrides")).items():
+        overrides[stage] = {**overrides.get(stage, {}), **extra}
+    pruner = raw.get("pruner")
+    if pruner is not None and (not isinstance(pruner, dict) or not isinstance(pruner.get("class"), str)):
+        raise SweepError(f"pruner must be null or {{class: MedianPruner, <its arguments>}} (a class of optuna.pruners); got {pruner!r}")
+    plot = raw.get("plot", "bars")
+    if plot not in PLOTS:
+        raise SweepError(f"plot must be one of {', '.join(PLOTS)}; got {plot!r}")
+    return Sweep(
+        path=str(path), study=study or raw.get("study") or f"{path.stem}-{preset}", preset=preset, configs=configs,
+        evaluate=dict(_mapping(f"presets.{preset}.evaluate", chosen.get("evaluate") or {})),
+        stages=stages, overrides=overrides, space=params, seeds=tuple(seeds), metric=objective["metric"], direction=direction,
+        sampler=sampler, pruner=pruner, paper={str(k): v for k, v in (raw.get("paper") or {}).items()},
+        description=str(raw.get("description", "")), plot=plot,
+    )
+
+
+def _possible_stages(params: tuple[Param, ...], stages: tuple[str, ...]) -> set[str]:
+    """Every stage some point may run (a choice may name its own stages)."""
+    possible = set(stages)
+    for p in params:
+        for choice in (p.choices or {}).values():
+            possible.update(choice.get("stages", ()))
+    return possible

@@ -1,0 +1,157 @@
+"""A trial's stages, each a fresh ``lift3dvla`` subprocess (memory and crashes stay contained):
+pretrain (GC-MAE, writes ``encoder.pt``) -> finetune (the policy, logs ``rollout/success_mean``)
+-> evaluate (``lift3dvla eval``, writes ``eval.json``). Logs go to ``<save_dir>/trial_<n>/<stage>/``."""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from lift3dvla.sweeps.spec import Point, Sweep
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+PRUNING_CALLBACK = "lift3dvla.callbacks.OptunaPruning"
+RUNNER_EVAL = ("ckpt", "out", "no-progress")  # eval options the runner sets itself
+STORAGE_ENV = "LIFT3DVLA_SWEEP_STORAGE"
+
+
+class StageFailed(RuntimeError):
+    """A stage exited non-zero; the message holds the end of its log."""
+
+    def __init__(self, stage: str, returncode: int, log: Path) -> None:
+        text = log.read_text(errors="replace") if log.exists() else ""
+        super().__init__(f"{stage} exited with status {returncode}: {_first_error(text)}\n(full log: {log})")
+        self.stage, self.returncode = stage, returncode
+
+
+def _first_error(log: str) -> str:
+    """The first exception line of a traceback (the cause, before any re-raise wraps it), else the last line."""
+    lines = [line.strip() for line in log.splitlines() if line.strip()]
+    errors = [line for line in lines if re.match(r"^[\w.]*(Error|Exception|Interrupt|Pruned)\b.*:", line)]
+    return errors[0] if errors else (lines[-1] if lines else "(no output)")
+
+
+def resolve_config(path: str) -> Path | None:
+    """A config file from the current directory, else from the project root."""
+    for candidate in (Path(path), PROJECT_ROOT / path):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def cli_value(value: Any) -> str:
+    """An override value as jsonargparse reads it from the command line."""
+    if isinstance(value, bool) or value is None:
+        return json.dumps(value)
+    return json.dumps(value) if isinstance(value, (dict, list)) else str(value)
+
+
+def _option(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def fit_args(sweep: Sweep, point: Point, stage: str, *, seed: int, save_dir: str, trial: int, trial_id: int,
+             encoder: str | None) -> list[str]:
+    """``fit`` arguments of a pretrain or finetune stage: base configs, overrides, seed, logger, pruning."""
+    args = ["fit"]
+    for config in sweep.configs[stage]:
+        args += ["-c", str(resolve_config(config) or config)]
+    args += [f"--{key}={cli_value(value)}" for key, value in point.overrides.get(stage, [])]
+    if stage == "finetune" and encoder is not None:
+        args.append(f"--model.init_args.encoder_path={encoder}")
+    args += [f"--seed_everything={seed}", f"--trainer.logger.init_args.save_dir={save_dir}",
+             f"--trainer.logger.init_args.name=trial_{trial}", f"--trainer.logger.init_args.version={stage}"]
+    last_fit = [s for s in point.stages if s != "evaluate"][-1]
+    if sweep.pruner is not None and stage == last_fit:  # the stage that logs the objective reports it
+        # The storage URL (it may hold a password) reaches the callback through STORAGE_ENV, not argv.
+        args += [f"--trainer.callbacks+={PRUNING_CALLBACK}", f"--trainer.callbacks.study_name={sweep.study}", f"--trainer.callbacks.trial_id={trial_id}",
+                 f"--trainer.callbacks.monitor={sweep.metric}"]
+    return args
+
+
+def eval_options(sweep: Sweep, point: Point) -> dict[str, Any]:
+    return {**sweep.evaluate, **dict(point.overrides.get("evaluate", []))}
+
+
+def eval_args(sweep: Sweep, point: Point, ckpt: str, out: str) -> list[str]:
+    args = ["eval", "--ckpt", ckpt, "--out", out, "--no-progress"]
+    for name, value in eval_options(sweep, point).items():
+        args += [_option(name), ",".join(map(str, value)) if isinstance(value, list) else cli_value(value)]
+    return args
+
+
+try:  # looked up here: between fork and exec only a plain foreign call is safe
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):
+    _PRCTL = None
+
+
+def _die_with_parent() -> None:
+    # A killed sweep must not leave its trainings running (Linux's PR_SET_PDEATHSIG = 1).
+    if _PRCTL is not None:
+        _PRCTL(1, int(signal.SIGKILL))
+
+
+def run_stage(stage: str, args: list[str], log: Path, storage: str) -> None:
+    """Run ``lift3dvla <args>`` with its output in ``log``; raise StageFailed on a non-zero exit."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as out:
+        out.write("$ lift3dvla " + " ".join(args) + "\n")
+        out.flush()
+        code = subprocess.run([sys.executable, "-m", "lift3dvla.cli", *args], stdout=out, stderr=subprocess.STDOUT,
+                              stdin=subprocess.DEVNULL, env={**os.environ, STORAGE_ENV: storage},
+                              preexec_fn=_die_with_parent if _PRCTL else None).returncode
+    if code != 0:
+        raise StageFailed(stage, code, log)
+
+
+def scalars(log_dir: Path) -> dict[str, float]:
+    """The last value of every TensorBoard scalar under ``log_dir``."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(log_dir), size_guidance={"scalars": 0}).Reload()
+    return {tag: float(events.Scalars(tag)[-1].value) for tag in events.Tags()["scalars"]}
+
+
+def eval_metrics(path: Path) -> dict[str, float]:
+    """eval.json's overall success rate, under the name the training rollouts log it."""
+    overall = json.loads(path.read_text())["overall"]["success_rate"]
+    return {"rollout/success_mean": float(overall), "eval/success_rate": float(overall)}
+
+
+def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, trial: int, trial_id: int,
+                     storage: str, metrics: dict[str, dict[str, float]], commands: dict[str, list[str]],
+                     on_stage: Callable[[str], None] = lambda stage: None) -> None:
+    """Run the point's stages in order, filling in each stage's metrics and command as it goes (so a
+    failed trial still records what it ran)."""
+    trial_dir = save_dir / f"trial_{trial}"
+    encoder = ckpt = None
+    for stage in point.stages:
+        on_stage(stage)
+        log_dir = trial_dir / stage
+        if stage == "evaluate":
+            out = trial_dir / "eval.json"
+            commands[stage] = eval_args(sweep, point, str(ckpt), str(out))
+            run_stage(stage, commands[stage], trial_dir / "evaluate.log", storage)
+            metrics[stage] = eval_metrics(out)
+            continue
+        commands[stage] = fit_args(sweep, point, stage, seed=seed, save_dir=str(save_dir), trial=trial,
+                                   trial_id=trial_id, encoder=encoder)
+        run_stage(stage, commands[stage], trial_dir / f"{stage}.log", storage)
+        metrics[stage] = scalars(log_dir)
+        checkpoints = log_dir / "checkpoints"
+        if stage == "pretrain":
+            encoder = str(checkpoints / "encoder.pt")
+            if not Path(encoder).is_file():
+                raise RuntimeError(f"pretrain wrote no {encoder}: its config needs the EncoderExport callback")
+        else:
+            ckpt = checkpoints / "last.ckpt"
+            if "evaluate" in point.stages and not ckpt.is_file():
+                raise RuntimeError(f"finetune wrote no {ckpt}: its config needs a ModelCheckpoint with save_last")

@@ -1,0 +1,343 @@
+"""Optuna sweeps: sweep files, the runner on real SQLite and PostgreSQL storages, resume after a kill,
+failed and pruned trials, two workers on one grid, the report and the ablations notebook."""
+
+from __future__ import annotations
+
+import getpass
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from lift3dvla.cli.sweep import main as sweep_main
+from lift3dvla.cli.sweep import report_main
+from lift3dvla.sweeps.storage import open_storage, open_study
+from lift3dvla.sweeps.spec import load_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEP_FILES = sorted((ROOT / "sweeps").glob("*.yaml"))
+
+# Tiny stages on the small reach store (64-point clouds): a few GC-MAE steps, one policy epoch with a
+# 5-step rollout, a 1-episode evaluation. Real subprocesses of the real CLI, only small.
+TINY_PRETRAIN = {
+    "model": {"init_args": {"encoder": {"init_args": {"depth": 1, "num_groups": 16, "group_size": 8}}, "decoder_depth": 1}},
+    "data": {"init_args": {"num_points": 64, "tasks": "reach", "batch_size": 8, "num_workers": 0, "val_episodes": 0.34}},
+    "trainer": {"max_steps": 2, "val_check_interval": 2, "check_val_every_n_epoch": None, "limit_val_batches": 1,
+                "log_every_n_steps": 1, "enable_progress_bar": False, "enable_model_summary": False},
+}
+TINY_FINETUNE = {
+    "model": {"init_args": {"hidden_dim": 16}},
+    "data": {"init_args": {"num_points": 64, "tasks": "reach", "batch_size": 8, "num_workers": 0, "val_episodes": 0.0}},
+    "trainer": {"max_epochs": 1, "limit_train_batches": 2, "check_val_every_n_epoch": 1, "log_every_n_steps": 1,
+                "enable_progress_bar": False, "enable_model_summary": False, "callbacks": [
+                    {"class_path": "lift3dvla.callbacks.RolloutEvaluation",
+                     "init_args": {"every_n_epochs": 1, "episodes": 1, "workers": 0, "max_steps": 5, "video": False}},
+                    {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                     "init_args": {"save_last": True, "save_top_k": 0, "save_on_train_epoch_end": True}}]},
+}
+
+
+def tiny_sweep(tmp: Path, store_dir: Path, name: str = "tiny", **fields) -> Path:
+    """A sweep file over the tiny stages; ``fields`` replace its defaults (a pretrain-only mask-ratio grid)."""
+    pretrain, finetune = tmp / "tiny_pretrain.yaml", tmp / "tiny_finetune.yaml"
+    pretrain.write_text(yaml.safe_dump(TINY_PRETRAIN))
+    finetune.write_text(yaml.safe_dump(TINY_FINETUNE))
+    data = {"data.init_args.data_dir": str(store_dir)}
+    spec = {
+        "preset": "cpu",
+        "presets": {"cpu": {"pretrain": [str(ROOT / "configs/gcmae/cpu.yaml"), str(pretrain)],
+                            "finetune": [str(ROOT / "configs/policy/mlp-cpu.yaml"), str(finetune)],
+                            "evaluate": {"episodes": 1, "workers": 0, "max_steps": 5}}},
+        "stages": ["pretrain"],
+        "overrides": {"pretrain": data, "finetune": data},
+        "space": {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 0.75]}},
+        "seeds": [0],
+        "objective": {"metric": "val/loss", "direction": "minimize"},
+        "sampler": "grid",
+        "pruner": None,
+        **fields,
+    }
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return path
+
+
+def sweep_cli(*args: str, cwd: Path, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lift3dvla.cli", "sweep", *args], cwd=cwd, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kwargs)
+
+
+def finish(process: subprocess.Popen, timeout: float = 600) -> str:
+    out, _ = process.communicate(timeout=timeout)
+    assert process.returncode == 0, out[-4000:]
+    return out
+
+
+def trials_of(study: str, url: str) -> list[optuna.trial.FrozenTrial]:
+    return optuna.load_study(study_name=study, storage=url).get_trials()
+
+
+def cells(trials) -> list[str]:
+    return [t.user_attrs["cell"] for t in trials]
+
+
+# --- sweep files -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", SWEEP_FILES, ids=lambda p: p.stem)
+def test_every_sweep_file_dry_runs(path, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    spec = yaml.safe_load(path.read_text())
+    missing = [f for stage in ("pretrain", "finetune") for f in [spec["presets"]["cpu"].get(stage)] if f and not (ROOT / f).exists()]
+    if missing:
+        pytest.skip(f"{path.name} needs {', '.join(missing)}, not in this tree yet")
+    assert sweep_main([str(path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    sweep = load_sweep(path)
+    assert f"study '{sweep.study}'" in out and "lift3dvla fit -c" in out
+    if sweep.sampler["name"] == "grid":
+        assert f"{len(sweep.grid_points()) * len(sweep.seeds)} trials" in out
+
+
+def test_sweep_files_define_the_papers_grids():
+    grids = {p.stem: load_sweep(p) for p in SWEEP_FILES}
+    assert [p.label for p in grids["mask_ratio"].grid_points()] == ["0.2", "0.3", "0.4", "0.5", "0.6", "0.7", "0.8", "0.9"]
+    assert grids["decoder_depth"].paper == {"1": 84.3, "2": 86.1, "4": 86.6, "16": 87.2}
+    assert len(grids["layers_stride"].grid_points()) == 7 and grids["layers_stride"].paper["4x4"] == 87.7
+    components = {p.label: p for p in grids["components"].grid_points()}
+    assert components["rgb_baseline"].stages == ("finetune", "evaluate")
+    assert ("model.init_args.objective", "static") in components["2ml_static"].overrides["pretrain"]
+    assert grids["tune"].sampler["name"] == "tpe"
+
+
+# --- bad input, before any trial ---------------------------------------------------------------
+
+
+def _fails(capsys, argv, *needles):
+    assert sweep_main(argv) == 2
+    err = capsys.readouterr().err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+def test_bad_sweep_files_fail_before_any_trial(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    store = tmp_path / "no-data-needed"
+    _fails(capsys, [str(tiny_sweep(tmp_path, store, "a", sampel="grid"))], "unknown key(s) sampel", "allowed:")
+    bad_key = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_rati", "values": [0.5]}}
+    _fails(capsys, [str(tiny_sweep(tmp_path, store, "b", space=bad_key))], "point '0.5'", "mask_rati", "--print_config")
+    bad_value = {"objective": {"stage": "pretrain", "key": "model.init_args.objective", "values": ["full", "both"]}}
+    _fails(capsys, [str(tiny_sweep(tmp_path, store, "c", space=bad_value))], "point 'both'", "full")
+    empty = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": []}}
+    _fails(capsys, [str(tiny_sweep(tmp_path, store, "d", space=empty))], "space.mask_ratio.values is empty")
+    _fails(capsys, [str(tiny_sweep(tmp_path, store, "e", space={}))], "space is empty")
+    unreachable = "postgresql://sweeper:secret@127.0.0.1:1/optuna"
+    err = _fails(capsys, [str(tiny_sweep(tmp_path, store, "f")), "--storage", unreachable], "cannot reach the storage")
+    assert "secret" not in err
+    assert not (tmp_path / "runs").exists()  # nothing ran, nothing was written
+
+
+def test_a_study_name_clash_with_another_search_space_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    open_study(load_sweep(tiny_sweep(tmp_path, tmp_path, "first", study="clash")), open_storage(url))
+    other = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 0.6]}}
+    _fails(capsys, [str(tiny_sweep(tmp_path, tmp_path, "second", study="clash", space=other)), "--storage", url],
+           "study 'clash'", "different sweep definition", "space", "delete-study")
+    assert trials_of("clash", url) == []
+
+
+# --- the runner ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def e2e(small_store_dir, tmp_path_factory):
+    """A two-point grid through pretrain -> finetune -> evaluate in a real SQLite storage."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    path = tiny_sweep(tmp, small_store_dir, "e2e", stages=["pretrain", "finetune", "evaluate"],
+                      objective={"metric": "rollout/success_mean", "direction": "maximize"},
+                      pruner={"class": "NopPruner"}, paper={0.5: 80.0, 0.75: 85.0}, plot="curve")
+    start = time.time()
+    out = finish(sweep_cli(str(path), "--workers", "2", cwd=tmp))  # both points at once
+    return {"tmp": tmp, "out": out, "url": f"sqlite:///{tmp / 'runs/sweeps/optuna.db'}", "study": "e2e-cpu",
+            "seconds": time.time() - start}
+
+
+def test_two_point_grid_runs_end_to_end_and_reports_both_points(e2e, capsys):
+    trials = trials_of(e2e["study"], e2e["url"])
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2, [t.user_attrs.get("error") for t in trials]
+    assert sorted(t.params["mask_ratio"] for t in trials) == [0.5, 0.75]
+    for t in trials:
+        log_dir = Path(e2e["tmp"]) / t.user_attrs["log_dir"]
+        assert (log_dir / "pretrain/checkpoints/encoder.pt").is_file() and (log_dir / "eval.json").is_file()
+        assert list((log_dir / "finetune").glob("events.out.tfevents.*"))  # TensorBoard
+        assert set(t.user_attrs["config"]) == {"pretrain", "finetune", "evaluate"}
+        assert 0.0 <= t.value <= 1.0 and t.value == t.user_attrs["metrics"]["evaluate"]["rollout/success_mean"]
+        assert t.intermediate_values  # the pruning callback reported the rollouts from inside the fit
+    out_csv = Path(e2e["tmp"]) / "results.csv"
+    assert report_main([e2e["study"], "--storage", e2e["url"], "--out", str(out_csv)]) == 0
+    printed = capsys.readouterr().out
+    assert "0.5 " in printed and "0.75" in printed and "85.0" in printed
+    rows = out_csv.read_text().splitlines()
+    assert rows[0].startswith("sweep,point,params,n_seeds,mean,std,paper") and len(rows) == 3
+
+
+def test_a_killed_sweep_resumes_without_rerunning_finished_points(small_store_dir, tmp_path):
+    path = tiny_sweep(tmp_path, small_store_dir, "killed")
+    url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
+    first = sweep_cli(str(path), "--heartbeat", "1", cwd=tmp_path, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        time.sleep(0.5)
+        try:
+            states = [t.state for t in trials_of("killed-cpu", url)]
+        except Exception:  # no database or study yet
+            continue
+        if states == [TrialState.COMPLETE, TrialState.RUNNING]:
+            break
+    else:
+        pytest.fail(f"the sweep never reached its second trial: {first.communicate()[0][-3000:]}")
+    os.killpg(first.pid, signal.SIGKILL)  # the sweep and its stage subprocess, mid-trial
+    first.wait()
+    done_before = trials_of("killed-cpu", url)[0]
+
+    out = finish(sweep_cli(str(path), "--heartbeat", "1", cwd=tmp_path))
+    trials = trials_of("killed-cpu", url)
+    assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE], out
+    assert trials[0].datetime_complete == done_before.datetime_complete  # not rerun
+    assert trials[1].user_attrs["cell"] == trials[2].user_attrs["cell"] != trials[0].user_attrs["cell"]
+    # Everything done: a third run has nothing to do.
+    assert "nothing to do" in finish(sweep_cli(str(path), cwd=tmp_path))
+
+
+def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path):
+    # mask_ratio 1.0 parses (a float) but GC-MAE refuses it when the trial builds the model.
+    space = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [1.0, 0.5]}}
+    finish(sweep_cli(str(tiny_sweep(tmp_path, small_store_dir, "failing", space=space)), cwd=tmp_path))
+    failed, done = trials_of("failing-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
+    assert failed.state == TrialState.FAIL and "mask_ratio must be in (0, 1)" in failed.user_attrs["error"]
+    assert "pretrain exited with status 1" in failed.user_attrs["error"]
+    assert done.state == TrialState.COMPLETE and done.params["mask_ratio"] == 0.5
+
+
+def test_a_pruned_trial_is_recorded_as_pruned(small_store_dir, tmp_path):
+    # No rollout success reaches 2.0: ThresholdPruner prunes at the first report, inside the fit.
+    space = {"lr": {"stage": "finetune", "key": "model.init_args.lr", "values": [1e-3]}}
+    path = tiny_sweep(tmp_path, small_store_dir, "pruned", stages=["finetune"], space=space,
+                      objective={"metric": "rollout/success_mean", "direction": "maximize"},
+                      pruner={"class": "ThresholdPruner", "lower": 2.0})
+    finish(sweep_cli(str(path), cwd=tmp_path))
+    (trial,) = trials_of("pruned-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
+    assert trial.state == TrialState.PRUNED and trial.user_attrs["pruned_at_epoch"] == 0
+    assert list(trial.intermediate_values) == [0]
+
+
+def _two_workers_split_the_grid(store_dir: Path, tmp: Path, url: str) -> None:
+    path = tiny_sweep(tmp, store_dir, "shared")  # two points, started at once: each worker takes one
+    workers = [sweep_cli(str(path), "--storage", url, "--heartbeat", "2", cwd=tmp) for _ in range(2)]
+    outs = [finish(w) for w in workers]
+    trials = trials_of("shared-cpu", url)
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2, outs
+    assert sorted(cells(trials)) == sorted(set(cells(trials)))  # no grid point twice
+    assert len({t.user_attrs["run"] for t in trials}) == 2, outs  # both workers took a share
+
+
+def test_two_worker_processes_split_a_grid_on_sqlite(small_store_dir, tmp_path):
+    _two_workers_split_the_grid(small_store_dir, tmp_path, f"sqlite:///{tmp_path / 'shared.db'}")
+
+
+# --- PostgreSQL, the multi-machine path ----------------------------------------------------------
+
+
+def _postgres_bin() -> Path | None:
+    found = shutil.which("pg_ctl")
+    if found:
+        return Path(found).resolve().parent
+    versions = sorted(Path("/usr/lib/postgresql").glob("*/bin/pg_ctl"))
+    return versions[-1].parent if versions else None
+
+
+@pytest.fixture(scope="module")
+def postgres_url():
+    """A throwaway PostgreSQL server on a free localhost port (as user postgres when we are root)."""
+    bin_dir = _postgres_bin()
+    if bin_dir is None:
+        message = "PostgreSQL is not installed (make install adds Debian's postgresql); skipping the PostgreSQL sweep test"
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+    data = Path(tempfile.mkdtemp(prefix="lift3dvla-pg-"))
+    if as_user:
+        shutil.chown(data, "postgres")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    user = "postgres" if as_user else getpass.getuser()
+    run = lambda *cmd: subprocess.run([*as_user, *cmd], capture_output=True, text=True, timeout=120)  # noqa: E731
+    init = run(str(bin_dir / "initdb"), "-D", str(data / "db"), "-U", user, "--auth=trust")
+    start = run(str(bin_dir / "pg_ctl"), "-D", str(data / "db"), "-l", str(data / "log"), "-w", "start", "-o",
+                f"-p {port} -k {data} -c listen_addresses=127.0.0.1") if init.returncode == 0 else init
+    if start.returncode != 0:
+        shutil.rmtree(data, ignore_errors=True)
+        pytest.fail(f"PostgreSQL did not start: {start.stdout}{start.stderr}")
+    yield f"postgresql://{user}@127.0.0.1:{port}/postgres"
+    run(str(bin_dir / "pg_ctl"), "-D", str(data / "db"), "-m", "immediate", "stop")
+    shutil.rmtree(data, ignore_errors=True)
+
+
+def test_two_worker_processes_split_a_grid_on_postgresql(small_store_dir, tmp_path, postgres_url):
+    _two_workers_split_the_grid(small_store_dir, tmp_path, postgres_url)
+
+
+# --- the notebook --------------------------------------------------------------------------------
+
+
+def _drawn_study(url: str, name: str, plot: str, labels: list[str], paper: dict) -> None:
+    """A study as the runner leaves it (two seeds per point), for the figure kinds the tiny sweep has not."""
+    study = optuna.create_study(study_name=name, storage=url, direction="maximize")
+    space = [{"name": "point", "choices": {label: {} for label in labels}}]
+    for key, value in {"definition": {"metric": "rollout/success_mean", "space": space}, "paper": paper, "plot": plot,
+                       "space": ["point"], "description": "drawn by the test"}.items():
+        study.set_user_attr(key, value)
+    distributions = {"point": optuna.distributions.CategoricalDistribution(labels),
+                     "seed": optuna.distributions.CategoricalDistribution([0, 1])}
+    for seed in (0, 1):
+        for i, label in enumerate(labels):
+            study.add_trial(optuna.trial.create_trial(
+                params={"point": label, "seed": seed}, distributions=distributions, value=0.1 * i + 0.05 * seed,
+                user_attrs={"point": label, "seed": seed, "log_dir": "/nonexistent"}))
+
+
+def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
+    import nbformat
+    from nbclient import NotebookClient
+
+    db = tmp_path / "optuna.db"
+    shutil.copy(Path(e2e["tmp"]) / "runs/sweeps/optuna.db", db)
+    url = f"sqlite:///{db}"
+    _drawn_study(url, "bars", "bars", ["rgb_baseline", "2ml", "full_gcmae"], {"rgb_baseline": 68.2, "full_gcmae": 88.6})
+    _drawn_study(url, "table", "table", ["1x1", "2x1", "2x2", "4x4"], {"1x1": 82.5, "4x4": 87.7})
+    notebook = nbformat.read(ROOT / "notebooks/ablations.ipynb", as_version=4)
+    figures = tmp_path / "figures"
+    env = {"LIFT3DVLA_SWEEP_STORAGE": url, "LIFT3DVLA_FIGURES_DIR": str(figures), "MPLBACKEND": "Agg"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(e2e["tmp"])}}).execute()
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+    written = sorted(p.name for p in figures.glob("*.png"))
+    assert {"e2e-cpu.png", "e2e-cpu_curves.png", "bars.png", "table.png"} <= set(written), written

@@ -8,7 +8,7 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 2     # ~1000 steps of batch 16: about 20 minutes on a 2-core CPU for 4 tasks x 20 demonstrations
+  max_epochs: 1     # ~500 steps of batch 16: about 10 minutes on a 2-core CPU for 4 tasks x 20 demonstrations
   log_every_n_steps: 10
   check_val_every_n_epoch: 1
   logger:
@@ -19,7 +19,7 @@ trainer:
   callbacks:
     - class_path: lift3dvla.callbacks.RolloutEvaluation   # a cheap look during training; eval the final checkpoint
       init_args:
-        every_n_epochs: 2
+        every_n_epochs: 1
         episodes: 5
         workers: 2
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt every epoch: the multi-task protocol scores the final one

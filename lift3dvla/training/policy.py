@@ -131,7 +131,11 @@ class DemonstrationPolicy(PolicyMixin, LightningModule):
         """MetaWorldPointCloudEnv settings that reproduce the training observations."""
         if not self.hparams.get("env"):
             raise ValueError("this policy was never fitted on demonstration stores: its observation settings are unknown")
-        return {**self.hparams.env, "rgb": self.hparams.get("observation") == "rgb" or bool(self.hparams.get("image_tokens"))}
+        return {**self.hparams.env, "rgb": self.needs_images()}
+
+    def needs_images(self) -> bool:
+        """Whether the policy reads the camera image (the env must render RGB for it)."""
+        return False
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         loss = self.compute_loss(batch)
@@ -205,6 +209,9 @@ class SingleTaskPolicy(DemonstrationPolicy):
     def make_head(self, state_dim: int, action_dim: int) -> MLPActionHead:
         h = self.hparams
         return MLPActionHead(self.encoder.embed_dim + state_dim, action_dim, h.horizon, h.hidden_dim, h.num_layers)
+
+    def needs_images(self) -> bool:
+        return self.hparams.observation == "rgb"
 
     def features(self, batch: dict) -> torch.Tensor:
         """(B, F + S): the pooled observation feature and the normalised state."""

@@ -124,6 +124,9 @@ class LayerwiseVLA(DemonstrationPolicy):
         for text in getattr(getattr(self.trainer, "datamodule", None), "instructions", None) or []:
             self.instruction_tokenizer.ids(text)
 
+    def needs_images(self) -> bool:
+        return self.hparams.image_tokens
+
     def reset(self) -> None:
         super().reset()
         self.generator = torch.Generator().manual_seed(self.hparams.sample_seed)

@@ -7,14 +7,14 @@ preset: cpu
 presets:
   cpu:
     finetune: configs/policy/vla-cpu.yaml
-    evaluate: {episodes: 10, seeds: [0], workers: 2}
+    evaluate: {episodes: 10, seeds: [1], workers: 2}   # seed 1: the fit's own rollouts use seed 0
     overrides:
       # 16 layers so that 4 layers at stride 4 (4, 8, 12, 16) fit; the CPU preset's 8 would refuse s*(n-1) >= L.
       finetune: {model.init_args.encoder_path: runs/quickstart/runs/gcmae-cpu/quickstart/checkpoints/encoder.pt,
                  model.init_args.llm_layers: 16}
   paper:
     finetune: configs/policy/vla-paper.yaml
-    evaluate: {tasks: paper13, episodes: 25, seeds: [0, 1, 2], workers: 8}
+    evaluate: {tasks: paper13, episodes: 25, seeds: [1, 2, 3], workers: 8}
     overrides:
       finetune: {model.init_args.encoder_path: runs/gcmae-paper/version_0/checkpoints/encoder.pt}
 stages: [finetune, evaluate]

@@ -8,11 +8,11 @@ presets:
   cpu:
     pretrain: configs/gcmae/cpu.yaml
     finetune: configs/policy/mlp-cpu.yaml
-    evaluate: {episodes: 10, seeds: [0], workers: 2}
+    evaluate: {episodes: 10, seeds: [1], workers: 2}   # seed 1: the fit's own rollouts use seed 0
   paper:
     pretrain: configs/gcmae/paper.yaml
     finetune: configs/policy/mlp-paper.yaml
-    evaluate: {episodes: 25, seeds: [0, 1, 2], workers: 8}
+    evaluate: {episodes: 25, seeds: [1, 2, 3], workers: 8}
     overrides:
       pretrain: {model.init_args.encoder.init_args.pretrained_path: /models/clip-vit-b16/open_clip_pytorch_model.bin}
 stages: [pretrain, finetune, evaluate]

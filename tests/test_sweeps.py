@@ -158,6 +158,26 @@ def test_a_study_name_clash_with_another_search_space_is_refused(tmp_path, capsy
     assert trials_of("clash", url) == []
 
 
+def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    argv = ["sweeps/mask_ratio.yaml", "--dry-run", "--points", "0.2,0.9", "--seeds", "1", "--set", "pretrain.trainer.max_steps=7",
+            "--set", "evaluate.episodes=3"]
+    assert sweep_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "2 trials (2 points x 1 seeds)" in out and "point 0.6" not in out
+    assert "point 0.2 (paper: -): trial 0 seed 1" in out and out.count("--trainer.max_steps=7") == 2
+    assert out.count("--episodes 3") == 2
+    full, smaller = load_sweep(ROOT / "sweeps/mask_ratio.yaml"), load_sweep(
+        ROOT / "sweeps/mask_ratio.yaml", extra_overrides={"pretrain": {"trainer.max_steps": 7}}, only_points=["0.2"])
+    assert smaller.definition() != full.definition()  # a smaller budget is another study
+    assert load_sweep(ROOT / "sweeps/mask_ratio.yaml", only_points=["0.2"], only_seeds=[0]).definition() == full.definition()
+    _fails(capsys, argv[:2] + ["--set", "pretrain.trainer.max_steps"], "--set", "STAGE.KEY=VALUE", "pretrain, finetune, evaluate")
+    _fails(capsys, argv[:2] + ["--set", "pretrain.trainer.max_stepz=7"], "max_stepz", "--print_config")
+    _fails(capsys, argv[:2] + ["--points", "0.25"], "unknown point(s) 0.25", "0.2, 0.3")
+    _fails(capsys, argv[:2] + ["--seeds", "5"], "--seeds", "[0, 1, 2]")
+    _fails(capsys, argv[:2] + ["--seeds", "a"], "--seeds must be comma-separated integers")
+
+
 # --- the runner ----------------------------------------------------------------------------------
 
 
@@ -219,6 +239,19 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_points(small_store_di
     assert trials[1].user_attrs["cell"] == trials[2].user_attrs["cell"] != trials[0].user_attrs["cell"]
     # Everything done: a third run has nothing to do.
     assert "nothing to do" in finish(sweep_cli(str(path), cwd=tmp_path))
+
+
+def test_points_run_now_and_a_later_run_fills_in_the_rest(small_store_dir, tmp_path):
+    path = tiny_sweep(tmp_path, small_store_dir, "picked")
+    url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
+    budget = ["--set", "pretrain.data.init_args.batch_size=4", "--study", "picked-batch4"]
+    finish(sweep_cli(str(path), *budget, "--points", "0.75", cwd=tmp_path))
+    (only,) = trials_of("picked-batch4", url)
+    assert only.params["mask_ratio"] == 0.75 and only.state == TrialState.COMPLETE
+    assert "--data.init_args.batch_size=4" in only.user_attrs["config"]["pretrain"]
+    finish(sweep_cli(str(path), *budget, cwd=tmp_path))
+    trials = trials_of("picked-batch4", url)
+    assert [t.params["mask_ratio"] for t in trials] == [0.75, 0.5] and trials[0].datetime_complete == only.datetime_complete
 
 
 def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path):

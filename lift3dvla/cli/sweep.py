@@ -1,6 +1,7 @@
 """``lift3dvla sweep`` and ``lift3dvla sweep-report``.
 
     lift3dvla sweep sweeps/mask_ratio.yaml [--storage URL] [--n-trials N] [--workers N] [--preset cpu] [--dry-run]
+        [--set STAGE.KEY=VALUE ...] [--points 0.2,0.6] [--seeds 0] [--study NAME]
     lift3dvla sweep-report STUDY [--storage URL] [--out results.csv]
 
 The default storage is the SQLite file ``runs/sweeps/optuna.db``; with ``postgresql://...`` workers on
@@ -15,6 +16,7 @@ import sys
 from pathlib import Path
 
 from lift3dvla.sweeps import SweepError, load_sweep
+from lift3dvla.sweeps.spec import parse_set
 
 log = logging.getLogger("lift3dvla.sweeps")
 
@@ -30,6 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=1, help="trials run at once by this process (default 1)")
     parser.add_argument("--heartbeat", type=int, default=30, help="seconds between a running trial's heartbeats; "
                         "a trial silent for 3 beats (a killed sweep) is failed and its point rerun (default 30)")
+    parser.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                        help="an extra fixed override, after the preset's (repeatable), e.g. pretrain.trainer.max_steps=60 "
+                             "or evaluate.episodes=5: a smaller budget; it changes the study's definition, so give a new --study")
+    parser.add_argument("--points", default=None, help="comma-separated grid point labels to run now (default: all)")
+    parser.add_argument("--seeds", default=None, help="comma-separated seeds of the file's to run now (default: all)")
     parser.add_argument("--dry-run", action="store_true", help="check everything and print the trials, run nothing")
     return parser
 
@@ -40,8 +47,7 @@ def _setup_logging() -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
-def dry_run(sweep, points) -> None:
-    from lift3dvla.sweeps.runner import grid_cells
+def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
     from lift3dvla.sweeps.stages import eval_args, fit_args
 
     print(f"sweep {sweep.path}: study {sweep.study!r}, preset {sweep.preset}, sampler {sweep.sampler['name']}, "
@@ -52,12 +58,15 @@ def dry_run(sweep, points) -> None:
         cells = [(points[0], sweep.seeds[0])]
         print("an example trial:")
     else:
-        cells = grid_cells(sweep)
-        print(f"{len(cells)} trials ({len(points)} points x {len(sweep.seeds)} seeds):")
+        cells = sweep.cells()
+        chosen = {point.label for point, _ in cells}
+        print(f"{len(cells)} trials ({len(chosen)} points x {len(cells) // max(len(chosen), 1)} seeds):")
     numbers = {}
     for n, (point, seed) in enumerate(cells):
         numbers.setdefault(point.label, []).append((n, seed))
     for point in points:
+        if point.label not in numbers:
+            continue
         trials = ", ".join(f"trial {n} seed {seed}" for n, seed in numbers.get(point.label, []))
         print(f"  point {point.label} (paper: {sweep.paper.get(point.label, '-')}): {trials}")
         n, seed = numbers[point.label][0]
@@ -66,7 +75,7 @@ def dry_run(sweep, points) -> None:
             if stage == "evaluate":
                 args = eval_args(sweep, point, "<finetune>/checkpoints/last.ckpt", f"<trial_{n}>/eval.json")
             else:
-                args = fit_args(sweep, point, stage, seed=seed, save_dir=f"runs/sweeps/{sweep.study}", trial=n,
+                args = fit_args(sweep, point, stage, seed=seed, save_dir=f"{runs_dir}/{sweep.study}", trial=n,
                                 trial_id=n, encoder=encoder)
             print(f"    {stage}: lift3dvla {' '.join(args)}")
 
@@ -78,7 +87,14 @@ def main(argv: list[str]) -> int:
         parser.error("--workers, --n-trials and --heartbeat must be >= 1")
     _setup_logging()
     try:
-        sweep = load_sweep(args.sweep, args.preset, args.study)
+        seeds = None
+        if args.seeds is not None:
+            try:
+                seeds = [int(s) for s in args.seeds.split(",")]
+            except ValueError:
+                raise SweepError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+        sweep = load_sweep(args.sweep, args.preset, args.study, extra_overrides=parse_set(args.set),
+                           only_points=args.points.split(",") if args.points is not None else None, only_seeds=seeds)
         from lift3dvla.sweeps.storage import build_pruner
         from lift3dvla.sweeps.validate import validate
 
@@ -86,7 +102,7 @@ def main(argv: list[str]) -> int:
         points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
         validate(sweep, points)
         if args.dry_run:
-            dry_run(sweep, points)
+            dry_run(sweep, points, args.runs_dir)
             return 0
         from lift3dvla.sweeps.runner import Run, run_sweep
         from lift3dvla.sweeps.storage import default_storage, open_storage, open_study, redact
@@ -99,7 +115,7 @@ def main(argv: list[str]) -> int:
         print(f"lift3dvla sweep: {error}", file=sys.stderr)
         return 2
     run = Run(sweep, study, storage, storage.url, runs_dir / sweep.study, max_trials=args.n_trials)
-    log.info("study %r in %s: %s", sweep.study, redact(url), f"{len(points) * len(sweep.seeds)} grid trials"
+    log.info("study %r in %s: %s", sweep.study, redact(url), f"{len(sweep.cells())} grid trials"
              if sweep.sampler["name"] == "grid" else f"{sweep.sampler.get('n_trials', 20)} TPE trials")
     counts = run_sweep(run, args.workers)
     states = [t.state.name for t in study.get_trials(deepcopy=False)]

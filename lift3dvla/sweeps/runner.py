@@ -33,10 +33,6 @@ def cell_key(params: dict) -> str:
     return json.dumps(params, sort_keys=True)
 
 
-def grid_cells(sweep: Sweep) -> list[tuple[Point, int]]:
-    return [(point, seed) for point in sweep.grid_points() for seed in sweep.seeds]
-
-
 @dataclass
 class Run:
     """One invocation of ``lift3dvla sweep``: its workers share the budget and the run id."""
@@ -89,7 +85,7 @@ class Run:
             for t in trials:
                 by_cell.setdefault(t.user_attrs.get("cell"), []).append(t)
             running = False
-            for point, seed in grid_cells(self.sweep):
+            for point, seed in self.sweep.cells():
                 previous = by_cell.get(cell_key({**point.params, "seed": seed}), [])
                 running |= any(t.state == TrialState.RUNNING for t in previous)
                 if any(t.state in TAKEN or (t.state == TrialState.FAIL and mine(t)) for t in previous):

@@ -82,6 +82,10 @@ class Sweep:
     paper: dict[str, Any] = field(default_factory=dict)
     description: str = ""
     plot: str = "bars"
+    # The grid cells this run takes (None: all). Not part of the definition: a later run without them
+    # fills in the rest of the same study.
+    only_points: tuple[str, ...] | None = None
+    only_seeds: tuple[int, ...] | None = None
 
     def definition(self) -> dict:
         """What makes two runs the same study (stored with it; report metadata left out)."""
@@ -109,6 +113,11 @@ class Sweep:
 
     def grid_points(self) -> list[Point]:
         return [self.point(params) for params in grid_params(self.space)]
+
+    def cells(self) -> list[tuple[Point, int]]:
+        """The (point, seed) grid cells this run takes, in file order."""
+        return [(point, seed) for point in self.grid_points() if self.only_points is None or point.label in self.only_points
+                for seed in self.seeds if self.only_seeds is None or seed in self.only_seeds]
 
 
 def grid_params(space: tuple[Param, ...] | list[Param]) -> list[dict[str, Any]]:
@@ -205,8 +214,25 @@ def _param(name: str, raw: Any, preset: str, sampler: str) -> Param:
     return Param(name, raw["stage"], raw["key"], values=list(values), labels=labels)
 
 
-def load_sweep(path: str | Path, preset: str | None = None, study: str | None = None) -> Sweep:
-    """Read and check a sweep file; ``preset`` / ``study`` override the file's."""
+def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``["pretrain.trainer.max_steps=60", ...]`` (``--set``) as overrides per stage; values are YAML."""
+    overrides: dict[str, dict[str, Any]] = {}
+    for item in items:
+        stage, _, rest = item.partition(".")
+        key, equals, value = rest.partition("=")
+        if stage not in STAGES or not key or not equals:
+            raise SweepError(f"--set {item!r}: give STAGE.KEY=VALUE with STAGE one of {', '.join(STAGES)}, "
+                             f"e.g. pretrain.trainer.max_steps=60 or evaluate.episodes=10")
+        overrides.setdefault(stage, {})[key] = yaml.safe_load(value)
+    return overrides
+
+
+def load_sweep(path: str | Path, preset: str | None = None, study: str | None = None,
+               extra_overrides: dict[str, dict[str, Any]] | None = None, only_points: list[str] | None = None,
+               only_seeds: list[int] | None = None) -> Sweep:
+    """Read and check a sweep file; ``preset`` / ``study`` override the file's. ``extra_overrides``
+    (``--set``) go after the preset's and are part of the study's definition; ``only_points`` /
+    ``only_seeds`` pick the grid cells this run takes."""
     path = Path(path)
     if not path.is_file():
         raise SweepError(f"sweep file {path} not found")
@@ -251,18 +277,31 @@ def load_sweep(path: str | Path, preset: str | None = None, study: str | None = 
     overrides = _stage_overrides("overrides", raw.get("overrides"))
     for stage, extra in _stage_overrides(f"presets.{preset}.overrides", chosen.get("overrides")).items():
         overrides[stage] = {**overrides.get(stage, {}), **extra}
+    for stage, extra in (extra_overrides or {}).items():
+        overrides[stage] = {**overrides.get(stage, {}), **extra}
     pruner = raw.get("pruner")
     if pruner is not None and (not isinstance(pruner, dict) or not isinstance(pruner.get("class"), str)):
         raise SweepError(f"pruner must be null or {{class: MedianPruner, <its arguments>}} (a class of optuna.pruners); got {pruner!r}")
     plot = raw.get("plot", "bars")
     if plot not in PLOTS:
         raise SweepError(f"plot must be one of {', '.join(PLOTS)}; got {plot!r}")
+    if (only_points is not None or only_seeds is not None) and sampler["name"] != "grid":
+        raise SweepError("--points and --seeds pick cells of a grid; this sweep's sampler is tpe")
+    if only_points is not None:
+        labels = [point_label(p) for p in grid_params(params)]
+        unknown = [p for p in only_points if p not in labels]
+        if unknown or not only_points:
+            raise SweepError(f"--points: unknown point(s) {', '.join(unknown) or '(none given)'}; the grid's points: {', '.join(labels)}")
+    if only_seeds is not None and (not only_seeds or any(s not in seeds for s in only_seeds)):
+        raise SweepError(f"--seeds: {only_seeds} must be some of the file's seeds {seeds}")
     return Sweep(
         path=str(path), study=study or raw.get("study") or f"{path.stem}-{preset}", preset=preset, configs=configs,
         evaluate=dict(_mapping(f"presets.{preset}.evaluate", chosen.get("evaluate") or {})),
         stages=stages, overrides=overrides, space=params, seeds=tuple(seeds), metric=objective["metric"], direction=direction,
         sampler=sampler, pruner=pruner, paper={str(k): v for k, v in (raw.get("paper") or {}).items()},
         description=str(raw.get("description", "")), plot=plot,
+        only_points=tuple(only_points) if only_points is not None else None,
+        only_seeds=tuple(only_seeds) if only_seeds is not None else None,
     )
 
 

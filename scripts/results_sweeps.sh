@@ -5,7 +5,7 @@
 #   bash scripts/results_sweeps.sh        # after scripts/results_single_task.sh; rerunning resumes
 #   DRY_RUN=1 bash scripts/results_sweeps.sh   # check and print the trials only
 #
-# Mask ratio: GC-MAE on all six tasks for 200 steps (the preset: 400) at each ratio, then the MLP
+# Mask ratio: GC-MAE on all six tasks for 150 steps (the preset: 400; the table's encoder also stopped at 150) at each ratio, then the MLP
 # policy on one task for 5 epochs (the preset: 10), then 10 rollouts on evaluation seed 1.
 # Layers x stride: the 16-layer CPU VLA on two tasks for one epoch, then 10 rollouts per task on seed 1.
 set -euo pipefail
@@ -20,7 +20,7 @@ REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage "sqlite:///$R/sweeps/o
 
 "${SWEEP[@]}" sweeps/mask_ratio.yaml ${DRY_RUN:+--dry-run} --study mask_ratio-cpu-small --points 0.2,0.6,0.9 --seeds 0 \
   --set pretrain.data.init_args.data_dir="$R/data" --set pretrain.data.init_args.tasks="$ALL_TASKS" \
-  --set pretrain.trainer.max_steps=200 \
+  --set pretrain.trainer.max_steps=150 \
   --set finetune.data.init_args.data_dir="$R/data" --set finetune.data.init_args.tasks="$MASK_TASK" \
   --set finetune.trainer.max_epochs=5 --set finetune.trainer.enable_progress_bar=false
 [ -n "${DRY_RUN:-}" ] || "${REPORT[@]}" mask_ratio-cpu-small --out "$R/sweeps/mask_ratio-cpu-small.csv"

@@ -5,14 +5,15 @@
 #   bash scripts/results_sweeps.sh        # after scripts/results_single_task.sh; rerunning resumes
 #   DRY_RUN=1 bash scripts/results_sweeps.sh   # check and print the trials only
 #
-# Mask ratio: GC-MAE on all six tasks for 150 steps (the preset: 400; the table's encoder also stopped at 150) at each ratio, then the MLP
-# policy on one task for 5 epochs (the preset: 10), then 10 rollouts on evaluation seed 1.
+# Mask ratio: GC-MAE on all six tasks for 150 steps at each ratio (the preset: 400; the single-task
+# table's encoder also stopped at 150), then the MLP policy on one task for 5 epochs (the preset: 10),
+# then 10 rollouts on evaluation seed 1.
 # Layers x stride: the 16-layer CPU VLA on two tasks for one epoch, then 10 rollouts per task on seed 1.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 R=${RESULTS_DIR:-runs/results}
 PYTHON=${PYTHON:-.venv/bin/python}
-MASK_TASK=${MASK_TASK:-reach}
+MASK_TASK=${MASK_TASK:-button-press}
 VLA_TASKS=${VLA_TASKS:-button-press,reach}
 ALL_TASKS=hand-insert,shelf-place,push-wall,button-press,drawer-open,reach
 SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir "$R/sweeps")

@@ -195,3 +195,26 @@ def test_metaworld_harness_scores_our_policy(trained):
     envs.close()
     assert set(per_task) == {f"{TASK}-v3"} and 0.0 <= mean_success <= 1.0  # MetaWorld's own task names
     assert len(returns[f"{TASK}-v3"]) == 2
+
+
+@pytest.mark.parametrize("config", sorted((ROOT / "configs/policy").glob("*.yaml")), ids=lambda p: p.stem)
+def test_policy_presets_keep_a_resumable_last_checkpoint_every_epoch(config, tmp_path):
+    """``--ckpt_path last`` resumes a killed fit from its last finished epoch, not from scratch."""
+    import yaml
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.demos.boring_classes import BoringModel
+
+    specs = [c["init_args"] for c in yaml.safe_load(config.read_text())["trainer"]["callbacks"]
+             if c["class_path"].endswith("ModelCheckpoint") and c["init_args"].get("save_last")]
+    assert specs, f"{config.name} has no ModelCheckpoint with save_last"
+    seen = []
+
+    class Watch(BoringModel):
+        def on_train_epoch_start(self) -> None:  # after the previous epoch's checkpoint callbacks ran
+            seen.append((tmp_path / "last.ckpt").exists())
+
+    trainer = Trainer(max_epochs=3, limit_train_batches=2, limit_val_batches=0, logger=False, enable_progress_bar=False,
+                      enable_model_summary=False, callbacks=[ModelCheckpoint(dirpath=tmp_path, **specs[0])])
+    trainer.fit(Watch())
+    assert seen == [False, True, True]
+    assert torch.load(tmp_path / "last.ckpt", weights_only=False)["epoch"] == 2

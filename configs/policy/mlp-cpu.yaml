@@ -30,8 +30,7 @@ trainer:
         filename: "best-{epoch:02d}"
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt every epoch, for --ckpt_path last
       init_args:
-        save_last: true
-        save_top_k: 0
+        save_last: link   # last.ckpt links to the newest epoch's file (with save_top_k 0 it is written only at the end)
         save_on_train_epoch_end: true
 model:
   class_path: lift3dvla.training.SingleTaskPolicy

@@ -24,8 +24,7 @@ trainer:
         workers: 2
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt every epoch: the multi-task protocol scores the final one
       init_args:
-        save_last: true
-        save_top_k: 0
+        save_last: link   # last.ckpt links to the newest epoch's file (with save_top_k 0 it is written only at the end)
         save_on_train_epoch_end: true
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:

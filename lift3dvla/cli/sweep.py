@@ -67,7 +67,7 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
     for point in points:
         if point.label not in numbers:
             continue
-        trials = ", ".join(f"trial {n} seed {seed}" for n, seed in numbers.get(point.label, []))
+        trials = ", ".join(f"trial {n} seed {seed}" for n, seed in numbers[point.label])
         print(f"  point {point.label} (paper: {sweep.paper.get(point.label, '-')}): {trials}")
         n, seed = numbers[point.label][0]
         encoder = "<pretrain>/checkpoints/encoder.pt" if "pretrain" in point.stages else None

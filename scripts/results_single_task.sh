@@ -2,7 +2,10 @@
 # The single-task table of docs/results.md: Lift3D-VLA-dagger (GC-MAE encoder, frozen, LoRA r = 2) beside
 # the PointNet baseline, both with configs/policy/mlp-cpu.yaml on the same 20 demonstrations per task.
 #
-#   bash scripts/results_single_task.sh        # RESULTS_DIR=runs/results RESULTS_TASKS=a,b,c to change
+#   bash scripts/results_single_task.sh        # RESULTS_DIR=runs/results RESULTS_TASKS=a,b,c RESULTS_ROWS=... to change
+#
+# Rows: lift3d (the head reads the encoder's CLS token, as in the paper), pointnet, and lift3d-mean (the
+# same encoder, the head reads the mean of its point tokens: --model.init_args.pooling mean).
 #
 # 1. collect 20 demonstrations per task; 2. one GC-MAE pretraining on all of them (configs/gcmae/cpu.yaml);
 # 3. per task and encoder: fit with rollouts on evaluation seed 0 (10 episodes at epochs 5 and 10; the
@@ -13,6 +16,10 @@ cd "$(dirname "$0")/.."
 R=${RESULTS_DIR:-runs/results}
 PYTHON=${PYTHON:-.venv/bin/python}
 TASKS=${RESULTS_TASKS:-hand-insert,shelf-place,push-wall,button-press,drawer-open,reach}  # hard tasks first
+ROWS=${RESULTS_ROWS:-lift3d,pointnet,lift3d-mean}
+for row in ${ROWS//,/ }; do  # before any long work
+  case $row in lift3d|lift3d-mean|pointnet) ;; *) echo "RESULTS_ROWS: unknown row '$row' (allowed: lift3d, lift3d-mean, pointnet)" >&2; exit 2 ;; esac
+done
 CLI=("$PYTHON" -m lift3dvla.cli)
 log() { echo "== $(date +%H:%M:%S) $*"; }
 
@@ -28,11 +35,14 @@ if [ ! -f "$R/runs/gcmae-cpu/all/done" ]; then
 fi
 
 for task in ${TASKS//,/ }; do
-  for row in lift3d pointnet; do
+  for row in ${ROWS//,/ }; do
     out="$R/eval/$row-$task.json"
     [ -f "$out" ] && continue
-    if [ "$row" = lift3d ]; then model=(--model.init_args.encoder_path "$ENCODER")
-    else model=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder); fi
+    case $row in
+      lift3d) model=(--model.init_args.encoder_path "$ENCODER") ;;
+      lift3d-mean) model=(--model.init_args.encoder_path "$ENCODER" --model.init_args.pooling mean) ;;
+      pointnet) model=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder) ;;
+    esac
     version="$row-$task"
     log "fit $version"
     "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml "${model[@]}" --data.init_args.data_dir "$R/data" \

@@ -1,6 +1,6 @@
 """Markdown tables of eval.json files beside the paper's numbers (docs/results.md).
 
-    python scripts/results_table.py runs/results/eval --tasks a,b,c            # single task: lift3d-T.json, pointnet-T.json
+    python scripts/results_table.py runs/results/eval --tasks a,b,c            # single task: <row>-<task>.json files
     python scripts/results_table.py runs/results/vla-eval.json --multi-task    # one multi-task eval.json
 """
 
@@ -18,21 +18,35 @@ def pct(value: float | None) -> str:
     return "-" if value is None else f"{100 * value:.0f}"
 
 
+# eval file prefix -> column; a column is shown when any of its files exists
+SINGLE_TASK_ROWS = {
+    "lift3d": "Lift3D-VLA-dagger (ours, CPU)",
+    "lift3d-mean": "Lift3D-VLA-dagger, mean-pooled tokens (ours, CPU)",
+    "pointnet": "PointNet (ours, CPU)",
+}
+
+
 def single_task(folder: Path, tasks: list[str]) -> str:
-    rows, ours, base = [], [], []
-    for task in tasks:
-        runs = {}
-        for row in ("lift3d", "pointnet"):
+    rates = {}  # (row, task) -> success rate
+    for row in SINGLE_TASK_ROWS:
+        for task in tasks:
             path = folder / f"{row}-{task}.json"
-            runs[row] = json.loads(path.read_text())["per_task"][task]["success_rate"] if path.exists() else None
-        ours.append(runs["lift3d"]), base.append(runs["pointnet"])
-        rows.append(f"| {task} | {pct(runs['lift3d'])} | {pct(runs['pointnet'])} | {paper.SINGLE_TASK[task]:.0f} | {paper.POINTNET[task]:.0f} |")
-    mean = lambda xs: None if None in xs else statistics.fmean(xs)  # noqa: E731
+            if path.exists():
+                rates[row, task] = json.loads(path.read_text())["per_task"][task]["success_rate"]
+    columns = [row for row in SINGLE_TASK_ROWS if any((row, task) in rates for task in tasks)]
+    # a mean over some tasks only would not compare with the other columns: "-" until all are measured
+    mean = lambda row: statistics.fmean(rates[row, t] for t in tasks) if all((row, t) in rates for t in tasks) else None  # noqa: E731
     paper_mean = lambda table: statistics.fmean(table[t] for t in tasks)  # noqa: E731
-    rows.append(f"| **mean** | **{pct(mean(ours))}** | **{pct(mean(base))}** | **{paper_mean(paper.SINGLE_TASK):.1f}** | "
-                f"**{paper_mean(paper.POINTNET):.1f}** |")
-    head = "| task | Lift3D-VLA-dagger (ours, CPU) | PointNet (ours, CPU) | Lift3D-VLA-dagger (paper) | PointNet (paper) |\n|---|---|---|---|---|"
-    return "\n".join([head, *rows])
+    lines = [
+        "| task | " + " | ".join(SINGLE_TASK_ROWS[c] for c in columns) + " | Lift3D-VLA-dagger (paper) | PointNet (paper) |",
+        "|---" * (len(columns) + 3) + "|",
+    ]
+    for task in tasks:
+        ours = " | ".join(pct(rates.get((c, task))) for c in columns)
+        lines.append(f"| {task} | {ours} | {paper.SINGLE_TASK[task]:.0f} | {paper.POINTNET[task]:.0f} |")
+    ours = " | ".join(f"**{pct(mean(c))}**" for c in columns)
+    lines.append(f"| **mean** | {ours} | **{paper_mean(paper.SINGLE_TASK):.1f}** | **{paper_mean(paper.POINTNET):.1f}** |")
+    return "\n".join(lines)
 
 
 def multi_task(path: Path) -> str:

@@ -21,6 +21,7 @@ from lift3dvla.data.store import store_path
 from lift3dvla.envs import MetaWorldPointCloudEnv, make_vector_env
 from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
 from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
+from lift3dvla.models import LiftedPointEncoder
 from lift3dvla.training import SingleTaskPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,6 +172,22 @@ def test_seven_dof_actions_work_by_configuration():
     batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 7)}
     policy.state_normalizer.fit(torch.rand(10, 7)), policy.action_normalizer.fit(torch.rand(10, 7))
     assert policy.predict_action_chunk(batch).shape == (3, 4, 7)
+
+
+def test_pooling_chooses_the_feature_the_head_reads():
+    torch.manual_seed(0)
+    encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8)
+    batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 4)}
+    out = encoder(batch["point_cloud"], batch["camera_to_world"])
+    for pooling, expected in [("encoder", out.pooled), ("mean", out.tokens.mean(1))]:
+        policy = SingleTaskPolicy(encoder=encoder, pooling=pooling, state_dim=4, action_dim=4).eval()
+        policy.state_normalizer.fit(torch.rand(10, 4))
+        features = policy.features(batch)
+        torch.testing.assert_close(features[:, : encoder.embed_dim], expected)
+        torch.testing.assert_close(features[:, encoder.embed_dim :], policy.state_normalizer(batch["state"]))
+    assert not torch.allclose(out.pooled, out.tokens.mean(1))
+    with pytest.raises(ValueError, match="pooling must be 'encoder' or 'mean'"):
+        SingleTaskPolicy(pooling="max")
 
 
 def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):

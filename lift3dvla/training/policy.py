@@ -16,6 +16,7 @@ from lift3dvla.models import LiftedPointEncoder, MLPActionHead, PointNetEncoder
 from lift3dvla.models.encoder import Trainable
 
 Observation = Literal["points", "rgb"]
+Pooling = Literal["encoder", "mean"]
 
 
 class PolicyMixin:
@@ -163,6 +164,10 @@ class SingleTaskPolicy(DemonstrationPolicy):
             ablation; set its ``trainable``), a PointNetEncoder (the paper's PointNet row), or the
             lifted encoder's image path with ``observation: rgb`` (the RGB baseline).
         observation: "points" (point cloud + camera pose) or "rgb" (camera image).
+        pooling: the observation feature the head reads. "encoder": the encoder's own pooled feature
+            (the ViT's CLS token, as in the paper; PointNet's max-pool). "mean": the mean of its output
+            tokens. GC-MAE's losses train the point tokens only, so with an encoder pretrained from
+            scratch the CLS token gets no direct signal (docs/results.md).
         state_dim, action_dim: taken from the data module at setup when None (4 and 4 in MetaWorld;
             7 or 14 work alike).
         horizon, execute_steps: actions predicted per plan, and executed before planning again.
@@ -176,6 +181,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
         encoder_path: str | None = None,
         encoder: LiftedPointEncoder | PointNetEncoder | None = None,
         observation: Observation = "points",
+        pooling: Pooling = "encoder",
         lora_rank: int = 2,
         encoder_trainable: Trainable = "lora",
         state_dim: int | None = None,
@@ -191,6 +197,8 @@ class SingleTaskPolicy(DemonstrationPolicy):
         super().__init__()
         if observation not in ("points", "rgb"):
             raise ValueError(f"observation must be 'points' or 'rgb', got {observation!r}")
+        if pooling not in ("encoder", "mean"):
+            raise ValueError(f"pooling must be 'encoder' or 'mean', got {pooling!r}")
         _check_execute_steps(execute_steps, horizon)
         # The encoder is rebuilt from the config stored with each checkpoint (load_policy), not from hparams.
         self.save_hyperparameters(ignore=["encoder"])
@@ -216,9 +224,10 @@ class SingleTaskPolicy(DemonstrationPolicy):
     def features(self, batch: dict) -> torch.Tensor:
         """(B, F + S): the pooled observation feature and the normalised state."""
         if self.hparams.observation == "rgb":
-            pooled = self.encoder.forward_image(self.encoder.normalize_images(batch["rgb"])).pooled
+            out = self.encoder.forward_image(self.encoder.normalize_images(batch["rgb"]))
         else:
-            pooled = self.encoder(batch["point_cloud"].float(), batch["camera_to_world"].float()).pooled
+            out = self.encoder(batch["point_cloud"].float(), batch["camera_to_world"].float())
+        pooled = out.tokens.mean(1) if self.hparams.pooling == "mean" else out.pooled
         return torch.cat([pooled, self.state_normalizer(batch["state"].float())], dim=-1)
 
     def predict_action_chunk(self, batch: dict) -> torch.Tensor:

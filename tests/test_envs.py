@@ -102,6 +102,17 @@ def test_cloud_in_crop_box_and_end_effector_in_cloud(reach_env):
         assert (dist < 0.1).sum() >= 5
 
 
+def test_first_frame_shows_this_episodes_goal():
+    """MetaWorld places reach's goal sphere (a site) after its last forward pass at reset."""
+    env = MetaWorldPointCloudEnv("reach")
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        goal = env.metaworld_env._target_pos
+        # the sphere's radius is 2 cm; FPS keeps several of its points
+        assert (np.linalg.norm(obs["point_cloud"] - goal, axis=1) < 0.03).sum() >= 3
+    env.close()
+
+
 def test_same_seed_identical_arrays():
     a, b = (MetaWorldPointCloudEnv("drawer-open", rgb=True) for _ in range(2))
     rollout(b, seed=99, steps=5)  # b's history differs before the seeded reset

@@ -24,6 +24,7 @@ from typing import Any
 
 import gymnasium as gym
 import metaworld
+import mujoco
 import numpy as np
 
 from lift3dvla.envs.camera import MujocoCamera
@@ -118,6 +119,10 @@ class MetaWorldPointCloudEnv(gym.Env):
         if seed is not None:
             self.metaworld_env.seed(seed)
         self.last_raw_obs, _ = self.metaworld_env.reset()
+        # MetaWorld moves the goal sites after its last forward pass, so without this the first frame
+        # shows the previous episode's goal (reach's goal sphere). mj_forward does not step: trajectories
+        # agree with those before this fix to 1e-9 (the solver's warm start).
+        mujoco.mj_forward(self.metaworld_env.model, self.metaworld_env.data)
         self._steps = 0
         obs, crop_count = self._observe()
         return obs, {"success": False, "crop_count": crop_count, "seed": seed}

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from lightning.pytorch import Trainer
+from lightning.pytorch import Callback, Trainer
 from lightning.pytorch.loggers import TensorBoardLogger
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from lift3dvla.callbacks import RolloutEvaluation
+from lift3dvla.callbacks import PreciseBatchNorm, RolloutEvaluation
 from lift3dvla.data import ActionChunkDataModule, DemoStore
 from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.data.store import store_path
@@ -188,6 +188,41 @@ def test_pooling_chooses_the_feature_the_head_reads():
     assert not torch.allclose(out.pooled, out.tokens.mean(1))
     with pytest.raises(ValueError, match="pooling must be 'encoder' or 'mean'"):
         SingleTaskPolicy(pooling="max")
+
+
+def test_precise_batch_norm_gives_validation_the_final_weights_statistics(small_store_dir, tmp_path):
+    """The head's first BatchNorm normalises the encoder feature: after PreciseBatchNorm its running
+    mean is the mean of its inputs over the training set under the final weights (brute force), and
+    validation already sees those statistics."""
+
+    class RunningMeanAtValidation(Callback):
+        def on_validation_epoch_start(self, trainer, pl_module):
+            self.seen = pl_module.head.mlp[1].running_mean.clone()
+
+    dm = datamodule(small_store_dir, val_episodes=0.5)
+    dm.setup("fit")
+    n = len(dm.train_dataset)
+    dm.batch_size = max(b for b in range(2, 17) if n % b == 0)  # the batches partition the training set
+
+    def fit(*callbacks) -> tuple[SingleTaskPolicy, torch.Tensor]:
+        """The policy after 2 epochs, and the mean input of its first BatchNorm over the training set."""
+        torch.manual_seed(0)
+        policy = SingleTaskPolicy(horizon=2, lr=1e-2)
+        Trainer(accelerator="cpu", max_epochs=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                enable_model_summary=False, default_root_dir=tmp_path, num_sanity_val_steps=0,
+                callbacks=list(callbacks)).fit(policy, datamodule=dm)
+        with torch.no_grad():
+            batch = next(iter(torch.utils.data.DataLoader(dm.train_dataset, batch_size=n)))
+            return policy, policy.head.mlp[0](policy.eval().features(batch)).mean(0)
+
+    probe = RunningMeanAtValidation()
+    policy, reference = fit(PreciseBatchNorm(num_batches=1000), probe)
+    torch.testing.assert_close(policy.head.mlp[1].running_mean, reference, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(probe.seen, policy.head.mlp[1].running_mean)
+    lagging, reference = fit()  # momentum 0.1 over a few batches, what the callback replaces
+    assert not torch.allclose(lagging.head.mlp[1].running_mean, reference, rtol=1e-2, atol=1e-3)
+    with pytest.raises(ValueError, match="num_batches must be >= 1"):
+        PreciseBatchNorm(num_batches=0)
 
 
 def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):

@@ -17,6 +17,9 @@ trainer:
       save_dir: runs
       name: policy-mlp-paper
   callbacks:
+    - class_path: lift3dvla.callbacks.PreciseBatchNorm  # the head's BatchNorm statistics of each epoch's final weights
+      init_args:
+        num_batches: 50
     - class_path: lift3dvla.callbacks.RolloutEvaluation
       init_args:
         every_n_epochs: 5

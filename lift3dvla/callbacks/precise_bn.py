@@ -31,7 +31,7 @@ class PreciseBatchNorm(Callback):
     Why: the running averages mix the last ~1/momentum batches, each normalised under other
     weights. The policy's BatchNorm head amplifies small frame-to-frame changes of the pooled
     feature (the first layer's inputs vary by a few hundredths), so while the encoder or its LoRA
-    still moves, that lag alone left eval-mode losses 5 to 100 times the training loss
+    still moves, that lag alone left eval-mode losses 2 to 100 times those of recomputed statistics
     (docs/results.md).
 
     The module must implement ``compute_loss(batch)`` (every DemonstrationPolicy does). Each rank

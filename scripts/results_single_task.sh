@@ -17,16 +17,22 @@ R=${RESULTS_DIR:-runs/results}
 PYTHON=${PYTHON:-.venv/bin/python}
 TASKS=${RESULTS_TASKS:-hand-insert,shelf-place,push-wall,button-press,drawer-open,reach}  # hard tasks first
 ROWS=${RESULTS_ROWS:-lift3d,pointnet,lift3d-mean}
-for row in ${ROWS//,/ }; do  # before any long work
-  case $row in lift3d|lift3d-mean|pointnet) ;; *) echo "RESULTS_ROWS: unknown row '$row' (allowed: lift3d, lift3d-mean, pointnet)" >&2; exit 2 ;; esac
-done
+ENCODER="$R/runs/gcmae-cpu/all/checkpoints/encoder.pt"
+row_model() {  # sets `model`: the fit arguments of row $1
+  case $1 in
+    lift3d) model=(--model.init_args.encoder_path "$ENCODER") ;;
+    lift3d-mean) model=(--model.init_args.encoder_path "$ENCODER" --model.init_args.pooling mean) ;;
+    pointnet) model=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder) ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-mean, pointnet)" >&2; exit 2 ;;
+  esac
+}
+for row in ${ROWS//,/ }; do row_model "$row"; done  # before any long work
 CLI=("$PYTHON" -m lift3dvla.cli)
 log() { echo "== $(date +%H:%M:%S) $*"; }
 
 log "collect 20 demonstrations of $TASKS"
 "${CLI[@]}" collect --tasks "$TASKS" --episodes 20 --out "$R/data" --seed 0 --workers 2 --no-progress
 
-ENCODER="$R/runs/gcmae-cpu/all/checkpoints/encoder.pt"
 if [ ! -f "$R/runs/gcmae-cpu/all/done" ]; then
   log "GC-MAE pretraining on all tasks"
   "${CLI[@]}" fit -c configs/gcmae/cpu.yaml --data.init_args.data_dir "$R/data" --data.init_args.tasks "$TASKS" \
@@ -38,11 +44,7 @@ for task in ${TASKS//,/ }; do
   for row in ${ROWS//,/ }; do
     out="$R/eval/$row-$task.json"
     [ -f "$out" ] && continue
-    case $row in
-      lift3d) model=(--model.init_args.encoder_path "$ENCODER") ;;
-      lift3d-mean) model=(--model.init_args.encoder_path "$ENCODER" --model.init_args.pooling mean) ;;
-      pointnet) model=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder) ;;
-    esac
+    row_model "$row"
     version="$row-$task"
     log "fit $version"
     "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml "${model[@]}" --data.init_args.data_dir "$R/data" \

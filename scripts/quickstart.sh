@@ -13,9 +13,9 @@ start=$(date +%s)
 echo "== 1. collect demonstrations: 20 $TASK episodes (1024-point clouds + RGB) into $Q/data"
 "${CLI[@]}" collect --tasks "$TASK" --episodes 20 --out "$Q/data" --seed 0 --no-progress
 
-echo "== 2. GC-MAE pretraining of the lifted encoder (configs/gcmae/cpu.yaml)"
+echo "== 2. GC-MAE pretraining of the lifted encoder (configs/gcmae/cpu.yaml, 400 of its 2000 steps, one task)"
 "${CLI[@]}" fit -c configs/gcmae/cpu.yaml --data.init_args.data_dir "$Q/data" --data.init_args.tasks "$TASK" \
-  "${LOG[@]}" --ckpt_path last
+  --trainer.max_steps 400 --trainer.val_check_interval 100 "${LOG[@]}" --ckpt_path last
 ENCODER="$Q/runs/gcmae-cpu/quickstart/checkpoints/encoder.pt"
 echo "   encoder export: $ENCODER"
 

@@ -117,6 +117,11 @@ def test_store_contents_and_metadata(small_store):
     assert attrs["collection"]["command"].startswith("lift3dvla collect --tasks reach --episodes 3")
     assert small_store.episode_seeds.tolist() == [0, 1, 2]
     assert small_store.read("point_cloud", slice(None)).shape == (small_store.num_frames, 64, 3)
+    # The simulator's full observation, every frame; its first four entries are the policy's state.
+    env_state = small_store.read("env_state", slice(None))
+    assert env_state.shape == (small_store.num_frames, 39) and np.isfinite(env_state).all()
+    np.testing.assert_array_equal(env_state[:, :4], small_store.read("state", slice(None)))
+    assert np.ptp(env_state[:, :3], axis=0).min() > 0.01  # the hand moves
     # zarr format 2, the anchors' layout: data/* and meta/episode_ends.
     root = zarr.open_group(str(small_store.path), mode="r")
     assert root.metadata.zarr_format == 2
@@ -229,7 +234,8 @@ def test_sigkill_mid_write_then_rerun_gives_exactly_n_whole_episodes(small_store
     assert_whole(store, episodes)
     assert store.episode_seeds.tolist() == list(range(episodes))
     # Interrupted and resumed, the store holds what an uninterrupted collection with the seed holds.
-    np.testing.assert_array_equal(store.read("point_cloud", slice(0, small_store.num_frames)), small_store.read("point_cloud", slice(None)))
+    for name in ("point_cloud", "env_state"):
+        np.testing.assert_array_equal(store.read(name, slice(0, small_store.num_frames)), small_store.read(name, slice(None)), err_msg=name)
 
 
 def test_uncommitted_tail_is_invisible_then_truncated(small_store_dir, tmp_path):

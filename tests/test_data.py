@@ -111,10 +111,11 @@ def test_geometry_pairs_stay_inside_episodes(small_store, gap):
         assert item["camera_to_world"].shape == (4, 4) and item["task"] == 0
 
 
-def test_frame_gap_too_large(small_store):
-    longest = int(small_store.episode_lengths().max())
-    with pytest.raises(ValueError, match=f"frame_gap={longest} leaves no frame pair.*{longest} frames"):
-        GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=longest)
+def test_frame_gap_past_the_shortest_episode_is_refused(small_store):
+    shortest = int(small_store.episode_lengths().min())
+    with pytest.raises(ValueError, match=f"frame_gap={shortest} is past the shortest.*frame_gap must be in \\[1, {shortest - 1}\\]"):
+        GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=shortest)
+    assert len(GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=shortest - 1)) > 0
 
 
 # -- normalisation --------------------------------------------------------------------------------

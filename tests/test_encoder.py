@@ -9,8 +9,10 @@ import safetensors.torch
 import timm
 import torch
 
+import torch.nn.functional as F
+
 from lift3dvla.models import LiftedPointEncoder, VirtualPlaneEmbedding, face_coordinates
-from lift3dvla.models.backbone import create_vit
+from lift3dvla.models.backbone import create_vit, oriented_sincos_grid
 
 BOX = ((-0.5, 0.2, 0.0), (0.5, 1.0, 0.6))
 
@@ -37,9 +39,116 @@ def test_face_coordinates_put_each_face_centre_at_the_origin():
     face_centres = torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
     uv = face_coordinates(face_centres)  # (6 points, 6 faces, 2)
     torch.testing.assert_close(uv[range(6), range(6)], torch.zeros(6, 2))
-    # Moving right in the world moves right on the front face and left on the back face.
+    # Moving right moves right on the front face; seen from outside the back face mirrors it, read
+    # consistently it does not.
     right = face_coordinates(torch.tensor([0.5, 0, 0]))
-    assert right[0, 0] > 0 and right[1, 0] < 0
+    assert right[0, 0] > 0 and right[1, 0] > 0
+    assert face_coordinates(torch.tensor([0.5, 0, 0]), "outside")[1, 0] < 0
+    with pytest.raises(ValueError, match="faces must be one of"):
+        face_coordinates(torch.zeros(3), "inside")
+
+
+# -- the lifted positions carry all three coordinates ---------------------------------------------
+
+
+def smooth_grid(dim: int = 64, seed: int = 0) -> torch.Tensor:
+    """A random smooth grid, a stand-in for a learned one: 4 x 4 noise upsampled to 14 x 14."""
+    noise = torch.randn(1, dim, 4, 4, generator=torch.Generator().manual_seed(seed))
+    return F.interpolate(noise, size=(14, 14), mode="bicubic", align_corners=True)[0]
+
+
+def sincos_grid(dim: int = 192) -> torch.Tensor:
+    return oriented_sincos_grid(14, 14, dim).reshape(14, 14, dim).permute(2, 0, 1)
+
+
+def random_centres(n: int, seed: int) -> torch.Tensor:
+    lo, hi = torch.tensor(BOX[0]), torch.tensor(BOX[1])
+    return (lo + torch.rand(1, n, 3, generator=torch.Generator().manual_seed(seed)) * (hi - lo))
+
+
+def flip_ratios(lifting: VirtualPlaneEmbedding, grid: torch.Tensor) -> list[float]:
+    """Per cube axis: median |PE_3D(c) - PE_3D(c with that axis flipped)| over the median PE_3D
+    distance of two random centres."""
+    centres = random_centres(2000, seed=1)
+    cube = lifting.cube_coordinates(centres)
+    pe = lifting(centres, grid)[0]
+    typical = (pe - pe.roll(1, 0)).norm(dim=-1).median()
+    ratios = []
+    for axis in range(3):
+        flipped = cube.clone()
+        flipped[..., axis] *= -1
+        world = lifting.center + flipped * lifting.half_extent  # fixed view: cube axes are the world's
+        ratios.append(((lifting(world, grid)[0] - pe).norm(dim=-1).median() / typical).item())
+    return ratios
+
+
+@pytest.mark.parametrize("grid", [sincos_grid(), smooth_grid()], ids=["sincos", "smooth"])
+def test_flipping_any_cube_axis_moves_pe3d(grid):
+    ratios = flip_ratios(VirtualPlaneEmbedding(*BOX, front_view="fixed"), grid)
+    assert min(ratios) >= 0.25, ratios
+    # The mirrored faces are blind to the depth axis: PE_3D(x, y, z) == PE_3D(x, y, -z).
+    mirrored = flip_ratios(VirtualPlaneEmbedding(*BOX, front_view="fixed", faces="outside"), grid)
+    assert mirrored[2] < 1e-4 and min(mirrored[:2]) >= 0.25, mirrored
+
+
+def probe_r2(features: torch.Tensor, targets: torch.Tensor, hidden: int, steps: int = 1500) -> torch.Tensor:
+    """R^2 per target column on the second half of the rows, of a read-out fitted on the first half:
+    ridge regression (hidden 0) or a one-hidden-layer MLP."""
+    torch.manual_seed(0)
+    half = len(features) // 2
+    x = (features - features[:half].mean(0)) / (features[:half].std(0) + 1e-6)
+    if hidden == 0:
+        xb = torch.cat([x, torch.ones(len(x), 1)], 1).double()
+        gram = xb[:half].T @ xb[:half] + 1e-3 * half * torch.eye(xb.shape[1], dtype=torch.float64)
+        pred = (xb[half:] @ torch.linalg.solve(gram, xb[:half].T @ targets[:half].double())).float()
+    else:
+        net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.GELU(), torch.nn.Linear(hidden, targets.shape[1]))
+        opt = torch.optim.Adam(net.parameters(), 1e-3)
+        for _ in range(steps):
+            idx = torch.randint(0, half, (256,))
+            loss = (net(x[idx]) - targets[idx]).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            pred = net(x[half:])
+    truth = targets[half:]
+    return 1 - (pred - truth).square().sum(0) / (truth - truth.mean(0)).square().sum(0)
+
+
+@pytest.mark.parametrize("grid", [sincos_grid(), smooth_grid()], ids=["sincos", "smooth"])
+def test_cube_coordinates_can_be_read_back_from_pe3d(grid):
+    """PE_3D is injective and smooth enough that a small MLP reads every axis back on held-out
+    centres; a linear read-out gets at most two axes' worth in all (lifting.py's module docstring),
+    and mirrored faces lose the depth axis whatever the read-out."""
+    centres = random_centres(6000, seed=2)
+    for faces, nonlinear_floor in (("consistent", 0.98), ("outside", None)):
+        lifting = VirtualPlaneEmbedding(*BOX, front_view="fixed", faces=faces)
+        pe, cube = lifting(centres, grid)[0], lifting.cube_coordinates(centres)[0]
+        mlp = probe_r2(pe, cube, hidden=256)
+        if nonlinear_floor is None:
+            assert mlp[2] < 0.1, mlp
+        else:
+            assert mlp.min() >= nonlinear_floor, mlp
+    linear = probe_r2(pe, cube, hidden=0)
+    assert linear.sum() <= 2.05, linear
+
+
+def test_oriented_grid_varies_over_its_cells_and_mixes_the_axes():
+    grid = sincos_grid()  # (D, 14, 14)
+    spread = grid.flatten(1).amax(1) - grid.flatten(1).amin(1)
+    assert spread.min() >= 0.05, spread.min()
+    # Not a sum f(u) + g(v), as MAE's grid is: the interaction left after removing row and column
+    # means is a large part of the variance.
+    centred = grid - grid.mean((1, 2), keepdim=True)
+    interaction = centred - centred.mean(1, keepdim=True) - centred.mean(2, keepdim=True)
+    assert interaction.square().sum() > 0.3 * centred.square().sum()
+    mae = create_vit("vit_tiny_patch16_224", depth=1, scratch_grid="axis")
+    mae_grid = mae.pos_embed[0, 1:].reshape(14, 14, -1).permute(2, 0, 1)
+    mae_spread = mae_grid.flatten(1).amax(1) - mae_grid.flatten(1).amin(1)
+    assert (mae_spread < 0.05).sum() > 50  # what the oriented grid replaces
+    with pytest.raises(ValueError, match="scratch_grid must be one of"):
+        create_vit("vit_tiny_patch16_224", depth=1, scratch_grid="learned")
 
 
 @pytest.mark.parametrize("front_view,pose", [("fixed", None), ("camera", camera_pose(0.7, -0.9))])
@@ -105,6 +214,7 @@ def test_encoder_shapes_and_image_path():
 @pytest.mark.parametrize(
     "trainable,expect",
     [
+        ("lift3d", lambda n: "lora_" in n or n.startswith("tokenizer.") or n == "vit.cls_token" or ".norm" in n or n.startswith("vit.norm")),
         ("lora+tokenizer", lambda n: "lora_" in n or n.startswith("tokenizer.")),
         ("lora", lambda n: "lora_" in n),
         ("all", lambda n: n != "vit.pos_embed" and not n.startswith("vit.patch_embed.")),  # points bypass patches

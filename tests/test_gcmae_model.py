@@ -8,7 +8,8 @@ from torch import nn
 
 from lift3dvla.geometry import gather_groups, gather_points, knn_group
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.gcmae import GCMAEModel
+from lift3dvla.geometry import chamfer_l2
+from lift3dvla.models.gcmae import GCMAEModel, fit_reference_shape
 from lift3dvla.models.masking import mask_tokens
 
 G, K = 16, 8
@@ -77,7 +78,7 @@ class Oracle(nn.Module):
 
 
 def test_perfect_prediction_gives_zero_loss():
-    model = small_model()
+    model = small_model(dynamic_residual=False)
     points, _, cam = clouds()
     encoder = model.encoder
     centers, groups = encoder.tokenizer.group(encoder.normalize_points(points))
@@ -94,7 +95,7 @@ def test_perfect_prediction_gives_zero_loss():
 
 
 def test_dynamic_target_is_the_next_frame_around_todays_centres():
-    model = small_model()
+    model = small_model(dynamic_residual=False)
     points, nxt, cam = clouds()
     encoder = model.encoder
     centers, _ = encoder.tokenizer.group(encoder.normalize_points(points))
@@ -103,6 +104,58 @@ def test_dynamic_target_is_the_next_frame_around_todays_centres():
     model.dynamic_decoder = Oracle(future)
     out = model(points, nxt, cam, generator=torch.Generator().manual_seed(6))
     assert out.dynamic.item() == pytest.approx(0.0, abs=1e-10)
+
+
+# -- the trivial references ------------------------------------------------------------------------
+
+
+def test_a_decoder_that_outputs_the_reference_shape_scores_the_static_reference():
+    model = small_model()
+    points, nxt, cam = clouds()
+    frames = model.group(points, nxt)
+    model.reference_shape.copy_(fit_reference_shape(frames.neighborhoods.flatten(0, 1), steps=50))
+    mask = mask_tokens(frames.centers, model.mask_ratio, generator=torch.Generator().manual_seed(3))
+    model.static_decoder = Oracle(model.reference_shape.expand(*mask.masked.shape, K, 3))
+    out = model.forward_grouped(frames, cam, generator=torch.Generator().manual_seed(3))
+    references = model.references(frames, out.mask)
+    assert out.static.item() == pytest.approx(references.static.item(), rel=1e-6)
+    assert references.static.item() > 1e-4  # one shape does not fit every neighbourhood
+
+
+def test_copy_reference_and_the_residual_forecast():
+    model = small_model()  # dynamic_residual: an untrained branch forecasts "no motion"
+    points, nxt, cam = clouds()
+    same = model.group(points, points)
+    out = model.forward_grouped(same, cam)
+    assert model.references(same, out.mask).dynamic_copy.item() == pytest.approx(0.0, abs=1e-10)
+    assert out.dynamic.item() == pytest.approx(0.0, abs=1e-10)
+    moved = model.group(points, nxt)
+    out = model.forward_grouped(moved, cam)
+    copy = model.references(moved, out.mask).dynamic_copy
+    assert copy.item() > 1e-5 and out.dynamic.item() == pytest.approx(copy.item(), rel=1e-6)
+
+
+def test_reference_shape_fits_a_shared_shape_and_beats_a_random_one():
+    gen = torch.Generator().manual_seed(0)
+    shape = torch.randn(K, 3, generator=gen) * 0.1
+    noisy = shape + 0.002 * torch.randn(200, K, 3, generator=gen)
+    fitted = fit_reference_shape(noisy, steps=300)
+    assert chamfer_l2(fitted.expand(200, -1, -1), noisy).item() < 1e-4
+    varied = torch.randn(300, K, 3, generator=gen) * torch.rand(300, 1, 1, generator=gen) * 0.2
+    fitted = fit_reference_shape(varied[:200])
+    held_out = varied[200:]
+    assert chamfer_l2(fitted.expand(100, -1, -1), held_out) < chamfer_l2(varied[:1].expand(100, -1, -1), held_out)
+
+
+def test_copy_reference_grows_with_the_frame_gap_on_real_episodes(small_store):
+    model = small_model()
+    clouds_ = torch.from_numpy(small_store.read("point_cloud", slice(None)))
+    copies = []
+    for gap in (1, 4, 12):
+        t = torch.tensor([s for e in range(small_store.num_episodes) for s in range(small_store.episode_slice(e).start, small_store.episode_slice(e).stop - gap)])
+        frames = model.group(clouds_[t], clouds_[t + gap])
+        copies.append(chamfer_l2(frames.neighborhoods.flatten(0, 1), frames.future.flatten(0, 1)).item())
+    assert copies[0] < copies[1] < copies[2], copies
 
 
 @pytest.mark.parametrize("objective,dead", [("static", "dynamic_decoder"), ("dynamic", "static_decoder")])

@@ -118,6 +118,9 @@ def test_sweep_files_define_the_papers_grids():
     assert components["rgb_baseline"].stages == ("finetune", "evaluate")
     assert ("model.init_args.objective", "static") in components["2ml_static"].overrides["pretrain"]
     assert grids["tune"].sampler["name"] == "tpe"
+    screen = grids["mask_ratio_probe"]  # pretrain only, the feature probe's R^2 as the objective
+    assert screen.stages == ("pretrain",) and screen.metric == "probe/mean/object" and screen.direction == "maximize"
+    assert [p.label for p in screen.grid_points()] == [p.label for p in grids["mask_ratio"].grid_points()]
 
 
 # --- bad input, before any trial ---------------------------------------------------------------

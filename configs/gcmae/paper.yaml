@@ -31,6 +31,10 @@ trainer:
     - class_path: lift3dvla.callbacks.PointCloudViews
       init_args:
         every_n_steps: 500
+    - class_path: lift3dvla.callbacks.FeatureProbe   # probe/<feature>/<target>: R^2 on held-out episodes
+      init_args:
+        max_tasks: 2     # the data's first two tasks: hand-insert and shelf-place below
+        stride: 4
 model:
   class_path: lift3dvla.training.GCMAE
   init_args:
@@ -52,6 +56,7 @@ model:
     decoder_heads: 8
     objective: full
     dynamic_weight: 1.0
+    dynamic_residual: true
     lr: 1.0e-4
     weight_decay: 0.05
     betas: [0.9, 0.999]
@@ -60,9 +65,10 @@ data:
   class_path: lift3dvla.data.GeometryDataModule
   init_args:
     data_dir: data/metaworld
-    tasks: paper13
+    # The paper's 13 tasks, the single-task table's hard ones first (FeatureProbe reads the first two).
+    tasks: hand-insert,shelf-place,push-wall,button-press,drawer-open,reach,assembly,bin-picking,box-close,dial-turn,hammer,peg-unplug-side,sweep-into
     # Per device: 4096 / (devices x nodes). 8 GPUs -> 512.
     batch_size: 512
     num_workers: 8
-    frame_gap: 1
+    frame_gap: 8       # the next frame at 10 Hz (MetaWorld steps at 80 Hz); 1 for datasets recorded at 3-15 Hz
     val_episodes: 0.05

@@ -1,7 +1,7 @@
 """The ``lift3dvla`` console script.
 
 ``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (configs, ``--print_config``,
-dotted overrides); ``collect``, ``eval``, ``sweep`` and ``sweep-report`` are ours, each a function
+dotted overrides); ``collect``, ``eval``, ``probe``, ``sweep`` and ``sweep-report`` are ours, each a function
 ``main(argv)`` (``module:function`` names another one).
 """
 
@@ -15,6 +15,7 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 OWN_COMMANDS = {
     "collect": "lift3dvla.cli.collect",
     "eval": "lift3dvla.cli.eval",
+    "probe": "lift3dvla.cli.probe",
     "sweep": "lift3dvla.cli.sweep",
     "sweep-report": "lift3dvla.cli.sweep:report_main",
 }
@@ -25,6 +26,7 @@ commands:
   {', '.join(LIGHTNING_COMMANDS):<28} train / evaluate with LightningCLI: lift3dvla fit -c config.yaml
   collect                      record MetaWorld demonstrations with point clouds
   eval                         roll out a policy checkpoint in MetaWorld, write eval.json
+  probe                        linear probe of a frozen encoder's features: R^2 of hand, object and goal positions
   sweep                        run an Optuna sweep file (sweeps/*.yaml): trials of pretrain / finetune / eval
   sweep-report                 a sweep's mean and std per point beside the paper's numbers, as CSV
 

@@ -35,7 +35,7 @@ from lift3dvla.data.store import (
     store_path,
 )
 from lift3dvla.data.workers import BackgroundWriter, run_in_processes
-from lift3dvla.envs.metaworld_env import ACTION_DIM, STATE_DIM, MetaWorldPointCloudEnv
+from lift3dvla.envs.metaworld_env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, MetaWorldPointCloudEnv
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, check_crop_box
 from lift3dvla.envs.scripted import record_demonstration, scripted_policy
 from lift3dvla.envs.tasks import instruction, resolve_tasks
@@ -112,7 +112,7 @@ class CollectConfig:
         }
 
     def layout(self) -> StoreLayout:
-        return StoreLayout(self.num_points, self.image_size, self.rgb, self.point_colors, STATE_DIM, ACTION_DIM)
+        return StoreLayout(self.num_points, self.image_size, self.rgb, self.point_colors, STATE_DIM, ACTION_DIM, ENV_STATE_DIM)
 
     def command(self, task: str | None = None) -> str:
         """The CLI command that reproduces (and resumes) this collection, for one task or all."""

@@ -104,7 +104,12 @@ class _DemoDataModule(LightningDataModule):
 
 
 class GeometryDataModule(_DemoDataModule):
-    """(P_t, P_{t+frame_gap}) pairs for GC-MAE (METHOD.md "GC-MAE (stage 1)")."""
+    """(P_t, P_{t+frame_gap}) pairs for GC-MAE (METHOD.md "GC-MAE (stage 1)").
+
+    ``frame_gap`` 8: MetaWorld steps at 80 Hz, so 8 steps is 10 Hz, a frame of the 3-15 Hz robot
+    datasets the paper's "next frame" comes from. At 1 the next frame is almost the current one
+    (copying it scores Chamfer 0.0006 on the paper's 13 tasks); at 8 copying scores 0.0031
+    (docs/results.md, "Representation")."""
 
     def __init__(
         self,
@@ -115,7 +120,7 @@ class GeometryDataModule(_DemoDataModule):
         val_episodes: float = 0.1,
         seed: int = 0,
         max_episodes: int | None = None,
-        frame_gap: int = 1,
+        frame_gap: int = 8,
         num_points: int = 1024,
     ) -> None:
         super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points)

@@ -59,13 +59,18 @@ class GeometryPairDataset(_MultiStoreDataset):
     the store's position in ``stores``).
     """
 
-    def __init__(self, stores: list[DemoStore], episodes: list, frame_gap: int = 1) -> None:
+    def __init__(self, stores: list[DemoStore], episodes: list, frame_gap: int = 8) -> None:
         if frame_gap < 1:
             raise ValueError(f"frame_gap must be >= 1, got {frame_gap}")
+        # Every selected episode must give pairs: a gap past the shortest would silently drop it.
+        lengths = [(int(s.episode_lengths()[e]), s.task, int(e)) for s, eps in zip(stores, episodes) for e in eps]
+        shortest = min(lengths, default=None)
+        if shortest is not None and frame_gap >= shortest[0]:
+            raise ValueError(
+                f"frame_gap={frame_gap} is past the shortest selected episode ({shortest[1]} episode {shortest[2]}, "
+                f"{shortest[0]} frames): frame_gap must be in [1, {shortest[0] - 1}]"
+            )
         super().__init__(stores, episodes, last_offset=frame_gap)
-        if len(self) == 0:
-            longest = max((int(s.episode_lengths()[list(e)].max()) for s, e in zip(stores, episodes) if len(e)), default=0)
-            raise ValueError(f"frame_gap={frame_gap} leaves no frame pair: the longest selected episode has {longest} frames")
         self.frame_gap = frame_gap
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor | int]:

@@ -85,6 +85,9 @@ class StoreLayout:
     point_colors: bool
     state_dim: int = 4
     action_dim: int = 4
+    # The simulator's full observation vector per frame (MetaWorld: 39-D), for feature probes; 0 in
+    # stores collected before it was recorded, which stay readable.
+    env_state_dim: int = 0
 
     def arrays(self) -> dict[str, tuple[tuple[int, ...], str, int, Any]]:
         """name -> (frame shape, dtype, frames per chunk, codec) of every data array."""
@@ -94,6 +97,8 @@ class StoreLayout:
             "action": ((self.action_dim,), "float32", _VECTOR_CHUNK, _FLOAT_CODEC),
             "crop_count": ((), "int32", _VECTOR_CHUNK, _FLOAT_CODEC),
         }
+        if self.env_state_dim:
+            specs["env_state"] = ((self.env_state_dim,), "float32", _VECTOR_CHUNK, _FLOAT_CODEC)
         if self.rgb:
             specs["rgb"] = ((self.image_size, self.image_size, 3), "uint8", _IMAGE_CHUNK, _IMAGE_CODEC)
         if self.point_colors:

@@ -33,6 +33,9 @@ from lift3dvla.envs.tasks import instruction, metaworld_name, resolve_tasks
 
 STATE_DIM = 4
 ACTION_DIM = 4
+# MetaWorld's full observation: hand xyz, gripper, object 1 pose (xyz, quaternion), object 2 pose, the
+# same 18 entries of the previous frame, goal xyz. Recorded as ``env_state`` for feature probes.
+ENV_STATE_DIM = 39
 
 
 def _unbounded(shape: tuple[int, ...]) -> gym.spaces.Box:

@@ -25,7 +25,7 @@ _RECORDED = ("point_cloud", "point_rgb", "rgb", "state")
 @dataclass
 class Demonstration:
     """One recorded episode. frames: name -> (T, ...) arrays (point_cloud, state, action, crop_count,
-    and rgb / point_rgb when the env makes them); success_step: first frame of the final success run,
+    env_state (MetaWorld's full 39-D observation), and rgb / point_rgb when the env makes them); success_step: first frame of the final success run,
     or -1 when the episode failed."""
 
     frames: dict[str, np.ndarray]
@@ -50,7 +50,7 @@ def record_demonstration(env: MetaWorldPointCloudEnv, policy: Policy, seed: int,
         raise ValueError(f"success_hold must be >= 1, got {success_hold}")
     obs, info = env.reset(seed=seed)
     observed = [key for key in _RECORDED if key in obs]
-    buffers: dict[str, list[np.ndarray]] = {key: [] for key in (*observed, "action", "crop_count")}
+    buffers: dict[str, list[np.ndarray]] = {key: [] for key in (*observed, "action", "crop_count", "env_state")}
     run, success_step = 0, -1
     for step in range(env.max_steps):
         with warnings.catch_warnings():
@@ -61,6 +61,7 @@ def record_demonstration(env: MetaWorldPointCloudEnv, policy: Policy, seed: int,
             buffers[key].append(obs[key])
         buffers["action"].append(action)
         buffers["crop_count"].append(np.int32(info["crop_count"]))
+        buffers["env_state"].append(env.last_raw_obs.astype(np.float32))  # the simulator's state at o_t
         obs, _, _, truncated, info = env.step(action)
         run = run + 1 if info["success"] else 0
         if run == success_hold:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
+from typing import Literal
 
 import timm
 import torch
@@ -15,6 +17,8 @@ from torch import nn
 log = logging.getLogger(__name__)
 
 WEIGHT_SUFFIXES = (".safetensors", ".pth", ".pt", ".bin", ".pth.tar")
+ScratchGrid = Literal["oriented", "axis"]
+SCRATCH_GRIDS = ("oriented", "axis")
 
 
 def _weights_overlay(pretrained_path: str) -> dict:
@@ -29,14 +33,19 @@ def _weights_overlay(pretrained_path: str) -> dict:
     return {"file": str(path)}
 
 
-def create_vit(name: str, pretrained_path: str | None = None, depth: int | None = None, **kwargs) -> VisionTransformer:
+def create_vit(
+    name: str, pretrained_path: str | None = None, depth: int | None = None, scratch_grid: ScratchGrid = "oriented", **kwargs
+) -> VisionTransformer:
     """A timm VisionTransformer with an absolute 2D positional-embedding grid and no classifier head.
 
-    From scratch (``pretrained_path=None``) the grid is fixed 2D sine-cosine embeddings (as in MAE), so
-    lifted points get spatial structure without pretraining. With weights, the model is built whole,
+    From scratch (``pretrained_path=None``) the grid is a fixed 2D sine-cosine embedding, so lifted
+    points get spatial structure without pretraining: ``scratch_grid`` "oriented" (default, see
+    ``oriented_sincos_grid``) or "axis" (MAE's, timm's ``build_sincos2d_pos_embed``). With weights, the model is built whole,
     loaded through timm's own checkpoint filters (CLIP / DINOv2 / SigLIP conversions, grid resampling),
     then cut to its first ``depth`` blocks if asked.
     """
+    if scratch_grid not in SCRATCH_GRIDS:
+        raise ValueError(f"scratch_grid must be one of {SCRATCH_GRIDS}, got {scratch_grid!r}")
     if name not in timm.list_models():
         raise ValueError(f"backbone {name!r} is not a timm model; e.g. vit_tiny_patch16_224, vit_base_patch16_clip_224")
     kwargs = {"num_classes": 0, **kwargs}
@@ -62,14 +71,39 @@ def create_vit(name: str, pretrained_path: str | None = None, depth: int | None 
             raise ValueError(f"depth must be in [1, {len(model.blocks)}] for {name!r}, got {depth}")
         model.blocks = model.blocks[:depth]
     if pretrained_path is None:
-        _set_sincos_grid(model)
+        _set_sincos_grid(model, scratch_grid)
     return model
 
 
-def _set_sincos_grid(model: VisionTransformer) -> None:
+def oriented_sincos_grid(height: int, width: int, dim: int) -> torch.Tensor:
+    """A fixed 2D sine-cosine grid (h*w, D) made for the few cells lifting reads.
+
+    MAE's grid (timm's ``build_sincos2d_pos_embed``) spends half the dimensions on each axis, with
+    frequencies made for thousands of positions: on a 14 x 14 grid 112 of 192 dimensions vary by
+    less than 0.05, and every dimension is a function of one axis, so the grid is a sum of a
+    function of u and one of v. Here each of the D/2 (sin, cos) pairs is a plane wave along its own
+    direction (golden-angle steps), with frequencies log-spaced from a quarter cycle to ~0.35 cycles
+    per cell across the grid: every dimension varies over the cells, and u and v mix.
+    """
+    if dim % 2:
+        raise ValueError(f"the grid width must be even, got {dim}")
+    waves = torch.arange(dim // 2, dtype=torch.float64)
+    angle = waves * math.pi * (3 - math.sqrt(5))
+    cycles = torch.logspace(math.log10(0.25), math.log10(0.35 * max(height, width)), dim // 2, dtype=torch.float64)
+    rows, cols = torch.meshgrid(
+        torch.linspace(1, -1, height, dtype=torch.float64), torch.linspace(-1, 1, width, dtype=torch.float64), indexing="ij"
+    )  # v up, u right, in [-1, 1] as lifting reads them
+    phase = (cols.reshape(-1, 1) * angle.cos() + rows.reshape(-1, 1) * angle.sin()) * cycles * math.pi  # (h*w, D/2)
+    return torch.cat([phase.sin(), phase.cos()], dim=1).float()
+
+
+def _set_sincos_grid(model: VisionTransformer, scratch_grid: ScratchGrid) -> None:
     grid_h, grid_w = model.patch_embed.grid_size
     dim = model.pos_embed.shape[-1]
-    sincos = build_sincos2d_pos_embed([grid_h, grid_w], dim=dim)  # (h*w, D)
+    if scratch_grid == "oriented":
+        sincos = oriented_sincos_grid(grid_h, grid_w, dim)
+    else:
+        sincos = build_sincos2d_pos_embed([grid_h, grid_w], dim=dim)  # (h*w, D)
     prefix = 0 if model.no_embed_class else model.num_prefix_tokens
     with torch.no_grad():
         model.pos_embed[0, prefix:] = sincos

@@ -9,13 +9,13 @@ import torch
 from torch import nn
 
 from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
-from lift3dvla.models.backbone import add_lora, create_vit, positional_grid
-from lift3dvla.models.lifting import FrontView, VirtualPlaneEmbedding
+from lift3dvla.models.backbone import ScratchGrid, add_lora, create_vit, positional_grid
+from lift3dvla.models.lifting import FaceOrientation, FrontView, VirtualPlaneEmbedding
 from lift3dvla.models.tokenizer import PointTokenizer
 from lift3dvla.models.workspace import WorkspaceNormalization
 
-Trainable = Literal["all", "lora+tokenizer", "lora", "none"]
-TRAINABLE_SETS = ("all", "lora+tokenizer", "lora", "none")
+Trainable = Literal["all", "lift3d", "lora+tokenizer", "lora", "none"]
+TRAINABLE_SETS = ("all", "lift3d", "lora+tokenizer", "lora", "none")
 DEFAULT_WORKSPACE = METAWORLD_WORKSPACE
 EXPORT_FORMAT = "lift3dvla.encoder/1"
 
@@ -39,9 +39,14 @@ class LiftedPointEncoder(nn.Module):
         num_groups, group_size: tokenizer G and k.
         workspace_min, workspace_max: the world box centres are normalised by (the data's crop box).
         front_view: "camera" (Lift3D-VLA) or "fixed" (Lift3D) virtual-cube orientation.
+        faces: how the cube faces read the grid: "consistent" (every axis survives the mean) or
+            "outside" (mirrored opposite faces, blind to the sign of the depth axis; see lifting.py).
+        scratch_grid: the fixed grid of a from-scratch ViT: "oriented" or "axis" (MAE's); see backbone.py.
         lora_rank, lora_alpha, lora_dropout: LoRA on attention (rank 0: none).
-        trainable: which parameters learn: "all", "lora+tokenizer" (GC-MAE on a pretrained backbone),
-            "lora" (policy fine-tuning) or "none".
+        trainable: which parameters learn: "all", "lift3d" (Lift3D's public fine-tuning set: LoRA, the
+            tokenizer, the class token and every norm; the class token's position adds to the token,
+            so training the token covers both), "lora+tokenizer" (GC-MAE on a pretrained backbone),
+            "lora" (the paper's policy fine-tuning) or "none".
         image_path: whether images go through this encoder (the RGB baseline): only then can the patch
             embedding learn, since point tokens bypass it (and DDP refuses parameters without gradients).
     """
@@ -56,6 +61,8 @@ class LiftedPointEncoder(nn.Module):
         workspace_min: tuple[float, float, float] = DEFAULT_WORKSPACE[0],
         workspace_max: tuple[float, float, float] = DEFAULT_WORKSPACE[1],
         front_view: FrontView = "camera",
+        faces: FaceOrientation = "consistent",
+        scratch_grid: ScratchGrid = "oriented",
         lora_rank: int = 0,
         lora_alpha: float | None = None,
         lora_dropout: float = 0.0,
@@ -67,15 +74,15 @@ class LiftedPointEncoder(nn.Module):
         self.config = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         if trainable not in TRAINABLE_SETS:
             raise ValueError(f"trainable must be one of {TRAINABLE_SETS}, got {trainable!r}")
-        if trainable in ("lora", "lora+tokenizer") and lora_rank < 1:
+        if trainable in ("lora", "lora+tokenizer", "lift3d") and lora_rank < 1:
             raise ValueError(f"trainable={trainable!r} needs LoRA: set lora_rank >= 1 (got {lora_rank})")
-        self.vit = create_vit(backbone, pretrained_path, depth)
+        self.vit = create_vit(backbone, pretrained_path, depth, scratch_grid)
         self.fixed_grid = pretrained_path is None  # the sine-cosine grid of a from-scratch ViT never learns
         self.image_path = image_path
         self.embed_dim = self.vit.embed_dim
         self.tokenizer = PointTokenizer(self.embed_dim, num_groups, group_size)
         self.workspace = WorkspaceNormalization(workspace_min, workspace_max)
-        self.lifting = VirtualPlaneEmbedding(*self.workspace.box, front_view)
+        self.lifting = VirtualPlaneEmbedding(*self.workspace.box, front_view, faces)
         if lora_rank > 0:
             add_lora(self.vit, lora_rank, lora_alpha, lora_dropout)
         self.trainable = trainable
@@ -90,10 +97,12 @@ class LiftedPointEncoder(nn.Module):
         if trainable not in TRAINABLE_SETS:
             raise ValueError(f"trainable must be one of {TRAINABLE_SETS}, got {trainable!r}")
         for name, param in self.named_parameters():
-            is_lora = "lora_" in name
+            is_lora, is_tokenizer = "lora_" in name, name.startswith("tokenizer.")
+            is_lift3d = name in ("vit.cls_token", "vit.reg_token") or ".norm" in name or name.startswith("vit.norm")
             param.requires_grad = {
                 "all": True,
-                "lora+tokenizer": is_lora or name.startswith("tokenizer."),
+                "lift3d": is_lora or is_tokenizer or is_lift3d,
+                "lora+tokenizer": is_lora or is_tokenizer,
                 "lora": is_lora,
                 "none": False,
             }[trainable]

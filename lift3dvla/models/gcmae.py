@@ -7,6 +7,7 @@ decoder, per-group Chamfer L2 losses, L = L_static + lambda * L_dynamic.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, NamedTuple
 
 import torch
@@ -19,6 +20,8 @@ from lift3dvla.models.masking import MaskType, TokenMask, mask_tokens, num_maske
 
 Objective = Literal["full", "static", "dynamic"]
 OBJECTIVES = ("full", "static", "dynamic")
+DecoderPositions = Literal["all", "queries"]
+DECODER_POSITIONS = ("all", "queries")
 
 
 class PointDecoder(nn.Module):
@@ -69,6 +72,39 @@ class GCMAEOutput(NamedTuple):
     dynamic_pred: torch.Tensor | None
 
 
+class GCMAEReferences(NamedTuple):
+    """What trivial predictors score on a batch, beside the learned branches (scalars, workspace units).
+
+    static: the fixed ``reference_shape`` output for every masked group (ignores the input: the floor
+    any encoder must beat). dynamic_copy: the current neighbourhood of each visible centre given as the
+    forecast of the next frame's (what a branch that learned no motion scores)."""
+
+    static: torch.Tensor
+    dynamic_copy: torch.Tensor
+
+
+def fit_reference_shape(neighborhoods: torch.Tensor, steps: int = 300, lr: float = 0.02, seed: int = 0) -> torch.Tensor:
+    """The one k-point shape with the lowest mean Chamfer L2 to the given neighbourhoods (M, k, 3),
+    by Adam from a random one of them. -> (k, 3)."""
+    if neighborhoods.dim() != 3 or neighborhoods.shape[0] < 1:
+        raise ValueError(f"neighborhoods must have shape (M >= 1, k, 3), got {tuple(neighborhoods.shape)}")
+    generator = torch.Generator().manual_seed(seed)
+    targets = neighborhoods.detach().float().cpu()
+    start = targets[torch.randint(len(targets), (1,), generator=generator)][0]
+    shape = (start + 0.01 * torch.randn(start.shape, generator=generator)).requires_grad_(True)
+    optimizer = torch.optim.Adam([shape], lr=lr)
+    with torch.enable_grad():
+        for step in range(steps):
+            batch = targets[torch.randint(len(targets), (min(len(targets), 512),), generator=generator)]
+            loss = chamfer_l2(shape.expand(len(batch), -1, -1), batch)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            for group in optimizer.param_groups:  # cosine decay, so the shape settles
+                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * (step + 1) / steps))
+    return shape.detach()
+
+
 class GCMAEModel(nn.Module):
     """The lifted encoder plus the two GC-MAE decoders.
 
@@ -79,6 +115,10 @@ class GCMAEModel(nn.Module):
         decoder_depth, decoder_heads: each decoder's shape (paper: 4 layers, 8 heads).
         objective: "full", "static" or "dynamic" (the component ablation).
         dynamic_weight: lambda in L = L_static + lambda * L_dynamic.
+        dynamic_residual: the dynamic decoder predicts each visible point's displacement to the next
+            frame (forecast = current neighbourhood + output), so a branch that learned no motion
+            scores exactly the copy reference and anything below it is learned dynamics; False: it
+            predicts the next frame's points outright, re-learning the visible geometry first.
     """
 
     def __init__(
@@ -90,8 +130,13 @@ class GCMAEModel(nn.Module):
         decoder_heads: int = 8,
         objective: Objective = "full",
         dynamic_weight: float = 1.0,
+        dynamic_residual: bool = True,
+        decoder_positions: DecoderPositions = "all",
     ) -> None:
         super().__init__()
+        if decoder_positions not in DECODER_POSITIONS:
+            raise ValueError(f"decoder_positions must be one of {DECODER_POSITIONS}, got {decoder_positions!r}")
+        self.decoder_positions = decoder_positions
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
         if dynamic_weight < 0:
@@ -101,16 +146,23 @@ class GCMAEModel(nn.Module):
         num_masked_tokens(encoder.tokenizer.num_groups, mask_ratio)  # fail now, not at the first batch
         self.encoder = encoder
         self.mask_ratio, self.mask_type, self.objective, self.dynamic_weight = mask_ratio, mask_type, objective, dynamic_weight
+        self.dynamic_residual = dynamic_residual
         dim, k = encoder.embed_dim, encoder.tokenizer.group_size
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
         nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.static_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
         self.dynamic_decoder = PointDecoder(dim, decoder_depth, decoder_heads, k)
+        if dynamic_residual:  # start from "no motion": the forecast is the copy until motion is learned
+            nn.init.zeros_(self.dynamic_decoder.head.weight)
+            nn.init.zeros_(self.dynamic_decoder.head.bias)
         # A branch switched off by ``objective`` is kept (checkpoints of every ablation look alike)
         # but frozen, so optimisers and DDP see only the parameters that get gradients.
         self.static_decoder.requires_grad_(objective != "dynamic")
         self.dynamic_decoder.requires_grad_(objective != "static")
         self.mask_token.requires_grad_(objective != "dynamic")
+        # The static branch's trivial reference (``fit_reference_shape``); saved with checkpoints so a
+        # resumed run scores against the same shape. Zero until fitted.
+        self.register_buffer("reference_shape", torch.zeros(k, 3))
 
     def encode_visible(self, tokens: torch.Tensor, positions: torch.Tensor, mask: TokenMask) -> torch.Tensor:
         """The encoder sees the visible tokens only. tokens, positions: (B, G, D) -> (B, V, D)."""
@@ -140,6 +192,8 @@ class GCMAEModel(nn.Module):
         mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
         visible = self.encode_visible(tokens, positions, mask)
         visible_pos = gather_points(positions, mask.visible)
+        if self.decoder_positions == "queries":  # the encoder's tokens must carry where they are
+            visible_pos = torch.zeros_like(visible_pos)
         static = dynamic = centers.new_zeros(())
         static_pred = dynamic_pred = None
 
@@ -154,10 +208,21 @@ class GCMAEModel(nn.Module):
 
         if self.objective in ("full", "dynamic"):
             dynamic_pred = self.dynamic_decoder(visible, visible_pos, visible.shape[1])
+            if self.dynamic_residual:
+                dynamic_pred = dynamic_pred + gather_groups(neighborhoods, mask.visible)
             dynamic = chamfer_l2(dynamic_pred.flatten(0, 1), gather_groups(future, mask.visible).flatten(0, 1))
 
         loss = static + self.dynamic_weight * dynamic
         return GCMAEOutput(loss, static, dynamic, mask, centers, static_pred, dynamic_pred)
+
+    def references(self, frames: GroupedFrames, mask: TokenMask) -> GCMAEReferences:
+        """The trivial references on the same groups the losses of ``forward_grouped`` score."""
+        masked = gather_groups(frames.neighborhoods, mask.masked).flatten(0, 1)
+        static = chamfer_l2(self.reference_shape.expand(len(masked), -1, -1).to(masked), masked)
+        dynamic_copy = chamfer_l2(
+            gather_groups(frames.neighborhoods, mask.visible).flatten(0, 1), gather_groups(frames.future, mask.visible).flatten(0, 1)
+        )
+        return GCMAEReferences(static, dynamic_copy)
 
     def forward(
         self,

@@ -6,7 +6,7 @@ import torch
 from lightning.pytorch import LightningModule
 
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.gcmae import GCMAEModel, GCMAEOutput, Objective
+from lift3dvla.models.gcmae import DecoderPositions, GCMAEModel, GCMAEOutput, Objective, fit_reference_shape
 from lift3dvla.models.masking import MaskType
 from lift3dvla.training.optim import adamw_cosine
 
@@ -18,8 +18,12 @@ class GCMAE(LightningModule):
     Args:
         encoder: the lifted encoder; its ``trainable`` declares what learns (LoRA + tokenizer for a
             pretrained backbone, everything for the from-scratch CPU default).
-        mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight: see GCMAEModel.
+        mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual:
+            see GCMAEModel.
         lr, weight_decay, betas, warmup_fraction: AdamW with cosine decay after linear warm-up.
+        reference_batches: training batches the static reference shape is fitted on at the start of
+            fitting (``GCMAEModel.reference_shape``); validation logs ``val/static_reference`` and
+            ``val/dynamic_copy_reference``, the scores of the two trivial predictors, on its own batches.
     """
 
     def __init__(
@@ -31,15 +35,23 @@ class GCMAE(LightningModule):
         decoder_heads: int = 8,
         objective: Objective = "full",
         dynamic_weight: float = 1.0,
+        dynamic_residual: bool = True,
+        decoder_positions: DecoderPositions = "all",
         lr: float = 1e-4,
         weight_decay: float = 0.05,
         betas: tuple[float, float] = (0.9, 0.999),
         warmup_fraction: float = 0.1,
+        reference_batches: int = 4,
     ) -> None:
         super().__init__()
+        if reference_batches < 1:
+            raise ValueError(f"reference_batches must be >= 1, got {reference_batches}")
         self.save_hyperparameters()
         encoder = encoder if encoder is not None else LiftedPointEncoder()
-        self.model = GCMAEModel(encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight)
+        self.model = GCMAEModel(
+            encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual,
+            decoder_positions,
+        )
 
     @property
     def encoder(self) -> LiftedPointEncoder:
@@ -56,12 +68,25 @@ class GCMAE(LightningModule):
                 f"or group_size={tokenizer.group_size}; use num_points >= {max(tokenizer.num_groups, tokenizer.group_size)}"
             )
 
+    def on_train_start(self) -> None:
+        # Once per run: a resumed run keeps the shape its checkpoint holds.
+        if bool((self.model.reference_shape == 0).all()):
+            groups = []
+            for _, batch in zip(range(self.hparams.reference_batches), self.trainer.train_dataloader):
+                points, next_points = batch["points"].to(self.device), batch["next_points"].to(self.device)
+                groups.append(self.model.group(points, next_points).neighborhoods.flatten(0, 1))
+            self.model.reference_shape.copy_(fit_reference_shape(torch.cat(groups)))
+
     def forward(self, batch: dict) -> GCMAEOutput:
         return self.model(batch["points"], batch["next_points"], batch.get("camera_to_world"))
 
     def _common_step(self, batch: dict, stage: str) -> GCMAEOutput:
-        out = self(batch)
+        frames = self.model.group(batch["points"], batch["next_points"])
+        out = self.model.forward_grouped(frames, batch.get("camera_to_world"))
         metrics = {f"{stage}/loss": out.loss, f"{stage}/static": out.static, f"{stage}/dynamic": out.dynamic}
+        if stage != "train":  # what trivial predictors score on the same groups
+            references = self.model.references(frames, out.mask)
+            metrics.update({f"{stage}/static_reference": references.static, f"{stage}/dynamic_copy_reference": references.dynamic_copy})
         self.log_dict(metrics, prog_bar=stage == "train", batch_size=batch["points"].shape[0], sync_dist=stage != "train")
         return out
 

@@ -20,8 +20,6 @@ from lift3dvla.models.masking import MaskType, TokenMask, mask_tokens, num_maske
 
 Objective = Literal["full", "static", "dynamic"]
 OBJECTIVES = ("full", "static", "dynamic")
-DecoderPositions = Literal["all", "queries"]
-DECODER_POSITIONS = ("all", "queries")
 
 
 class PointDecoder(nn.Module):
@@ -131,12 +129,8 @@ class GCMAEModel(nn.Module):
         objective: Objective = "full",
         dynamic_weight: float = 1.0,
         dynamic_residual: bool = True,
-        decoder_positions: DecoderPositions = "all",
     ) -> None:
         super().__init__()
-        if decoder_positions not in DECODER_POSITIONS:
-            raise ValueError(f"decoder_positions must be one of {DECODER_POSITIONS}, got {decoder_positions!r}")
-        self.decoder_positions = decoder_positions
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
         if dynamic_weight < 0:
@@ -192,8 +186,6 @@ class GCMAEModel(nn.Module):
         mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
         visible = self.encode_visible(tokens, positions, mask)
         visible_pos = gather_points(positions, mask.visible)
-        if self.decoder_positions == "queries":  # the encoder's tokens must carry where they are
-            visible_pos = torch.zeros_like(visible_pos)
         static = dynamic = centers.new_zeros(())
         static_pred = dynamic_pred = None
 

@@ -6,7 +6,7 @@ import torch
 from lightning.pytorch import LightningModule
 
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.gcmae import DecoderPositions, GCMAEModel, GCMAEOutput, Objective, fit_reference_shape
+from lift3dvla.models.gcmae import GCMAEModel, GCMAEOutput, Objective, fit_reference_shape
 from lift3dvla.models.masking import MaskType
 from lift3dvla.training.optim import adamw_cosine
 
@@ -36,7 +36,6 @@ class GCMAE(LightningModule):
         objective: Objective = "full",
         dynamic_weight: float = 1.0,
         dynamic_residual: bool = True,
-        decoder_positions: DecoderPositions = "all",
         lr: float = 1e-4,
         weight_decay: float = 0.05,
         betas: tuple[float, float] = (0.9, 0.999),
@@ -49,8 +48,7 @@ class GCMAE(LightningModule):
         self.save_hyperparameters()
         encoder = encoder if encoder is not None else LiftedPointEncoder()
         self.model = GCMAEModel(
-            encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual,
-            decoder_positions,
+            encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual
         )
 
     @property

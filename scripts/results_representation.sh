@@ -6,7 +6,7 @@
 #
 # 1. collect 20 demonstrations of the paper's 13 tasks (no images: GC-MAE and the probe read clouds);
 # 2. GC-MAE with configs/gcmae/cpu.yaml (the "after" encoder), and with main's settings before this
-#    section's fixes (mirrored faces, MAE's grid, frame_gap 1, direct dynamic forecast, 400 steps on
+#    section's fixes (mirrored faces, MAE's grid, frame_gap 1, direct dynamic forecast, 150 steps on
 #    button-press: the "before" encoder); 3. PointNet policies (configs/policy/mlp-cpu.yaml) on the probe
 #    tasks; 4. probes of every encoder (docs/results/representation/probe-<row>.json); 5. the single-task
 #    policy on SETS_TASK with encoder_trainable lora, lift3d and all, each scored by 50 rollouts
@@ -57,6 +57,7 @@ policy() {  # policy VERSION TASK [overrides...]: a resumable mlp-cpu fit into r
 
 gcmae paper13
 ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
+"$PYTHON" scripts/results_curves.py runs/gcmae-cpu/paper13 --out "$OUT/gcmae-curves" > "$OUT/gcmae-curves.md"
 probe gcmae "$ENCODER"
 
 # Fresh (unpretrained) encoders, one per positional fix: what lifting alone gives the features.
@@ -87,8 +88,9 @@ for set in ${SETS//,/ }; do
   fi
 done
 
-# main's encoder before this section's fixes, at main's budget (400 steps, button-press, frame_gap 1).
-gcmae before --data.init_args.tasks button-press --data.init_args.frame_gap 1 --trainer.max_steps 400 \
+# main's encoder before this section's fixes, as docs/results.md's single-task table had it (the CPU
+# preset's settings then, stopped at step 150; frame_gap 1; one task here, button-press, the quickstart's).
+gcmae before --data.init_args.tasks button-press --data.init_args.frame_gap 1 --trainer.max_steps 150 \
   --trainer.val_check_interval 50 --model.init_args.dynamic_residual false \
   --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
 probe before runs/gcmae-cpu/before/checkpoints/encoder.pt

@@ -79,7 +79,7 @@ def oriented_sincos_grid(height: int, width: int, dim: int) -> torch.Tensor:
     """A fixed 2D sine-cosine grid (h*w, D) made for the few cells lifting reads.
 
     MAE's grid (timm's ``build_sincos2d_pos_embed``) spends half the dimensions on each axis, with
-    frequencies made for thousands of positions: on a 14 x 14 grid 112 of 192 dimensions vary by
+    frequencies made for thousands of positions: on a 14 x 14 grid 94 of 192 dimensions vary by
     less than 0.05, and every dimension is a function of one axis, so the grid is a sum of a
     function of u and one of v. Here each of the D/2 (sin, cos) pairs is a plane wave along its own
     direction (golden-angle steps), with frequencies log-spaced from a quarter cycle to ~0.35 cycles

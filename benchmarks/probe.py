@@ -53,8 +53,9 @@ def main() -> None:
 
     start = time.time()
     stores = [DemoStore.open(store_path(args.data, task)) for task in tasks]
-    torch.manual_seed(0)
-    lifted = {"gcmae": load_encoder(args.gcmae), "fresh": LiftedPointEncoder().eval()}
+    torch.manual_seed(0)  # the fresh encoder of scripts/results_representation.sh (weights seed 0)
+    fresh = LiftedPointEncoder().eval()
+    lifted = {"gcmae": load_encoder(args.gcmae), "fresh": fresh}
     rows = {}
     for name, encoder in lifted.items():
         summary = run_probe(encoder, stores).summary()

@@ -50,10 +50,12 @@ def check_env_state(stores: list[DemoStore]) -> None:
         )
 
 
-def probe_frames(store: DemoStore, episodes: list[int], stride: int) -> np.ndarray:
-    """Every ``stride``-th frame of the given episodes. -> (F,) frame indices."""
+def probe_frames(store: DemoStore, episodes: list[int], stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every ``stride``-th frame of the given episodes. -> (frame indices (F,), episode of each (F,))."""
     parts = [np.arange(store.episode_slice(e).start, store.episode_slice(e).stop, stride) for e in episodes]
-    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+    if not parts:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate(parts), np.repeat(np.asarray(episodes, dtype=np.int64), [len(p) for p in parts])
 
 
 @torch.no_grad()
@@ -193,8 +195,7 @@ def run_probe(
             raise ValueError(f"{store.path}: {count} episodes cannot be split into training and held-out ones (need >= 2)")
         splits = {}
         for name, episodes in (("train", train_eps), ("test", test_eps)):
-            frames = probe_frames(store, episodes, stride)
-            owner = np.repeat(episodes, [len(probe_frames(store, [e], stride)) for e in episodes])
+            frames, owner = probe_frames(store, episodes, stride)
             splits[name] = (encode_frames(encoder, store, frames, batch_size), store.read("env_state", frames).astype(np.float64), owner)
         (f_train, s_train, g_train), (f_test, s_test, _) = splits["train"], splits["test"]
         y_train = np.concatenate([s_train[:, PROBE_TARGETS[t]] for t in targets], 1)

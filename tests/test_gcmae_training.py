@@ -13,7 +13,7 @@ from lightning.pytorch import Trainer
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from lift3dvla.data import GeometryDataModule
-from lift3dvla.models import LiftedPointEncoder
+from lift3dvla.models import LiftedPointEncoder, load_lifted_encoder
 from lift3dvla.training import GCMAE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,8 +89,8 @@ def test_cli_fit_resume_export_and_views(small_store_dir, tmp_path):
 
     # The encoder export reloads into an identical encoder.
     module = GCMAE.load_from_checkpoint(resumed)
-    exported = LiftedPointEncoder.load(resumed.parent / "encoder.pt")
-    from_ckpt = LiftedPointEncoder.load(resumed)
+    exported = load_lifted_encoder(resumed.parent / "encoder.pt")
+    from_ckpt = load_lifted_encoder(resumed)
     points = torch.rand(2, 64, 3) * 0.4 + torch.tensor([-0.2, 0.4, 0.05])
     camera = torch.eye(4).expand(2, 4, 4)
     module.eval(), exported.eval(), from_ckpt.eval()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -102,13 +103,10 @@ def test_a_dead_rollout_worker_is_reported_and_the_rest_go_on(trained, tmp_path,
     from lift3dvla.envs import instruction
 
     _, path = trained
-    checkpoint = torch.load(path, weights_only=False)
-    checkpoint["policy_class"] = "crashing_policy.CrashingPolicy"  # tests/helpers: spawned workers inherit sys.path
-    crashing = tmp_path / "crashing.ckpt"
-    torch.save(checkpoint, crashing)
-    monkeypatch.syspath_prepend(str(ROOT / "tests/helpers"))
+    # Spawned workers start with this PYTHONPATH, whose sitecustomize makes the policy die on reach.
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT / "tests/helpers/crash_on_instruction"), os.environ.get("PYTHONPATH", "")]))
     monkeypatch.setenv("LIFT3DVLA_CRASH_INSTRUCTION", instruction("reach"))
-    results = evaluate(str(crashing), ["reach", TASK], [0], 1, workers=1, max_steps=5, progress=False)
+    results = evaluate(str(path), ["reach", TASK], [0], 1, workers=1, max_steps=5, progress=False)
     dead, alive = results
     assert (dead.task, dead.seed, dead.success) == ("reach", 100_000, False) and "worker process died" in dead.error
     assert alive.task == TASK and alive.error is None and alive.steps == 5
@@ -179,15 +177,20 @@ def test_pooling_chooses_the_feature_the_head_reads():
     encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8)
     batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 4)}
     out = encoder(batch["point_cloud"], batch["camera_to_world"])
-    for pooling, expected in [("encoder", out.pooled), ("mean", out.tokens.mean(1))]:
+    brute_max = torch.stack([torch.stack([t[:, d].max() for d in range(t.shape[1])]) for t in out.tokens])
+    expected = {"encoder": out.pooled, "mean": out.tokens.mean(1), "max": brute_max,
+                "mean_max": torch.cat([out.tokens.mean(1), brute_max], 1)}
+    for pooling, feature in expected.items():
         policy = SingleTaskPolicy(encoder=encoder, pooling=pooling, state_dim=4, action_dim=4).eval()
         policy.state_normalizer.fit(torch.rand(10, 4))
         features = policy.features(batch)
-        torch.testing.assert_close(features[:, : encoder.embed_dim], expected)
-        torch.testing.assert_close(features[:, encoder.embed_dim :], policy.state_normalizer(batch["state"]))
+        width = feature.shape[1]
+        assert policy.head(features).shape == (3, 1, 4)  # the head was built for this width
+        torch.testing.assert_close(features[:, :width], feature)
+        torch.testing.assert_close(features[:, width:], policy.state_normalizer(batch["state"]))
     assert not torch.allclose(out.pooled, out.tokens.mean(1))
-    with pytest.raises(ValueError, match="pooling must be 'encoder' or 'mean'"):
-        SingleTaskPolicy(pooling="max")
+    with pytest.raises(ValueError, match="pooling must be one of encoder, mean, max, mean_max"):
+        SingleTaskPolicy(pooling="sum")
 
 
 def test_precise_batch_norm_gives_validation_the_final_weights_statistics(small_store_dir, tmp_path):

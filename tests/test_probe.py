@@ -41,7 +41,7 @@ def test_ridge_recovers_a_planted_linear_signal_and_not_shuffled_targets():
 def test_probe_on_a_store(small_store):
     result = run_probe(tiny_encoder(), [small_store], ["hand", "goal"], val_episodes=0.34, stride=3)
     row = result.r2["reach"]
-    assert set(row) == {"pooled", "mean"} and set(row["mean"]) == {"hand", "goal"}
+    assert set(row) == {"pooled", "mean", "max", "mean_max"} and set(row["mean"]) == {"hand", "goal"}
     assert all(len(axes) == 3 for axes in row["mean"].values())
     # The goal is fixed within an episode: with one held-out episode every axis is constant (NaN).
     assert all(np.isnan(v) for v in row["mean"]["goal"])
@@ -86,7 +86,7 @@ def test_probe_cli_writes_json(small_store_dir, tmp_path, capsys):
     assert cli(["probe", "--encoder", str(tmp_path / "encoder.pt"), "--data-dir", str(small_store_dir), "--tasks", "reach",
                 "--val-episodes", "0.34", "--stride", "4", "--out", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert set(report["r2"]["reach"]) == {"pooled", "mean"} and set(report["mean"]["mean"]) == set(PROBE_TARGETS)
+    assert set(report["r2"]["reach"]) == {"pooled", "mean", "max", "mean_max"} and set(report["mean"]["mean"]) == set(PROBE_TARGETS)
     assert "(mean)" in capsys.readouterr().out
 
 
@@ -116,7 +116,7 @@ def test_load_encoder_reads_exports_and_policy_checkpoints_without_running_code(
     torch.testing.assert_close(loaded.state_dict(), pointnet.state_dict())
     marker = tmp_path / "ran"
     torch.save({"format": "lift3dvla.encoder/1", "config": _Marker(str(marker))}, tmp_path / "evil.pt")
-    with pytest.raises(ValueError, match="cannot be read as plain tensors"):
+    with pytest.raises(ValueError, match="could run code: refused"):
         load_encoder(tmp_path / "evil.pt")
     assert not marker.exists()
 

@@ -13,7 +13,7 @@ log = logging.getLogger(__name__)
 
 class EncoderExport(Callback):
     """Each time a checkpoint is saved, write ``<checkpoint dir>/<filename>`` with the module's
-    ``encoder`` (weights + config; ``LiftedPointEncoder.load`` reads it)."""
+    ``encoder`` (weights + config; ``lift3dvla.models.load_encoder`` reads it)."""
 
     def __init__(self, filename: str = "encoder.pt") -> None:
         self.filename = filename

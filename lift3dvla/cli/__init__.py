@@ -8,6 +8,7 @@ dotted overrides); ``collect``, ``eval``, ``probe``, ``sweep`` and ``sweep-repor
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
@@ -33,6 +34,11 @@ commands:
 `lift3dvla <command> --help` shows the command's options."""
 
 
+def debug_enabled() -> bool:
+    """LIFT3DVLA_DEBUG=1: show tracebacks instead of one-line messages."""
+    return os.environ.get("LIFT3DVLA_DEBUG", "") not in ("", "0")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -41,8 +47,19 @@ def main(argv: list[str] | None = None) -> int:
     command, rest = argv[0], argv[1:]
     if command in LIGHTNING_COMMANDS:
         from lift3dvla.cli.lightning import run_lightning_cli
+        from lift3dvla.data.store import StoreError
 
-        run_lightning_cli([command, *rest])
+        ours = (ValueError, FileNotFoundError, StoreError)  # our checks of settings, data and files
+        try:
+            run_lightning_cli([command, *rest])
+        except ours as error:
+            if debug_enabled():
+                raise
+            while isinstance(error.__cause__, ours):  # jsonargparse wraps the error an __init__ raised
+                error = error.__cause__
+            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+            print(f"lift3dvla {command}: {first} (LIFT3DVLA_DEBUG=1 shows the traceback)", file=sys.stderr)
+            return 2
         return 0
     if command not in OWN_COMMANDS:
         allowed = ", ".join([*LIGHTNING_COMMANDS, *OWN_COMMANDS])

@@ -3,8 +3,8 @@
     lift3dvla probe --encoder runs/gcmae-cpu/version_0/checkpoints/encoder.pt \
                     --data-dir runs/data/paper13 --tasks shelf-place,hand-insert [--out probe.json]
 
-Ridge regression from the frozen features ("pooled": CLS or PointNet's max-pool; "mean": the mean
-of the tokens) to the end effector, the first object and the goal (``data/env_state``), fitted on the
+Ridge regression from the frozen features ("pooled": CLS or PointNet's max-pool; "mean", "max",
+"mean_max": over the tokens, as the policy's ``pooling`` options) to the end effector, the first object and the goal (``data/env_state``), fitted on the
 training episodes and scored by R^2 per axis on the held-out ones (the DataModules' split). Prints a
 table and writes (or prints) the JSON. ``--encoder fresh`` probes an unpretrained CPU lifted encoder.
 """

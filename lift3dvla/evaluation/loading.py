@@ -1,69 +1,45 @@
-"""Rebuild a policy from its Lightning checkpoint alone."""
+"""Rebuild a policy from its Lightning checkpoint alone, without running code from the file."""
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
-import torch
+from lift3dvla.models import load_encoder
+from lift3dvla.models.files import ENCODER_CLASSES, build_with_weights, read_weights_file
+from lift3dvla.training import LayerwiseVLA, SingleTaskPolicy
+
+# The policy classes a checkpoint may name (looked up here, never imported from the file's words).
+POLICY_CLASSES = {f"{c.__module__}.{c.__qualname__}": c for c in (SingleTaskPolicy, LayerwiseVLA)}
+
+__all__ = ["POLICY_CLASSES", "load_encoder", "load_policy", "read_policy_checkpoint"]
 
 
-def _import(path: str):
-    module, _, name = path.rpartition(".")
-    return getattr(importlib.import_module(module), name)
+def read_policy_checkpoint(path: str | Path) -> dict:
+    """The checkpoint dict at ``path``, read without running code, once its policy and encoder classes
+    are known ones; else a one-line ValueError naming the file (checked before any rollout starts)."""
+    checkpoint = read_weights_file(path, "checkpoint")
+    if "policy_class" not in checkpoint:
+        kind = "a GC-MAE checkpoint, an encoder" if "encoder_export" in checkpoint else "not a lift3dvla policy checkpoint"
+        raise ValueError(f"checkpoint {path} has no 'policy_class': {kind} (give a policy checkpoint from lift3dvla fit)")
+    for field, classes in (("policy_class", POLICY_CLASSES), ("encoder_class", ENCODER_CLASSES)):
+        if checkpoint.get(field) not in classes:
+            raise ValueError(f"checkpoint {path}: {field} {checkpoint.get(field)!r} is not one of {', '.join(classes)}")
+    return checkpoint
 
 
 def load_policy(path: str | Path, map_location: str = "cpu"):
     """A policy LightningModule in eval mode, with its normalisers, from ``path``.
 
-    The stage-1 encoder is rebuilt from the config stored in the checkpoint, so the file it was
-    first loaded from need not exist any more.
+    The stage-1 encoder is rebuilt from the config stored in the checkpoint, so the file it was first
+    loaded from need not exist any more. Only tensors and plain data are read (``weights_only``).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    checkpoint = torch.load(path, map_location=map_location, weights_only=False)
-    if not isinstance(checkpoint, dict) or "policy_class" not in checkpoint:
-        raise ValueError(f"{path} is not a lift3dvla policy checkpoint (no 'policy_class'; a GC-MAE checkpoint is an encoder)")
-    cls = _import(checkpoint["policy_class"])
-    encoder = _import(checkpoint["encoder_class"]).from_config(checkpoint["encoder_config"])
-    policy = cls.load_from_checkpoint(path, map_location=map_location, encoder_path=None, encoder=encoder)
+    checkpoint = read_policy_checkpoint(path)
+    cls = POLICY_CLASSES[checkpoint["policy_class"]]
+    encoder_state = {k.removeprefix("encoder."): v for k, v in checkpoint.get("state_dict", {}).items() if k.startswith("encoder.")}
+    encoder = build_with_weights(ENCODER_CLASSES[checkpoint["encoder_class"]], checkpoint.get("encoder_config"), encoder_state, path)
+    try:
+        policy = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, encoder_path=None, encoder=encoder)
+    except (RuntimeError, TypeError, KeyError) as error:
+        raise ValueError(f"checkpoint {path} does not rebuild its {cls.__name__}: {str(error).splitlines()[0]}") from None
     policy.eval()
     return policy
-
-
-def load_encoder(path: str | Path) -> torch.nn.Module:
-    """The point encoder inside any of our files, frozen-ready (eval mode), without executing code:
-    an encoder export (``encoder.pt``), a GC-MAE checkpoint, or a policy checkpoint (its lifted or
-    PointNet encoder). Only tensors and plain containers are read (``weights_only=True``)."""
-    from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
-    from lift3dvla.models.encoder import EXPORT_FORMAT
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"encoder file {path} does not exist")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # pickled objects beyond tensors and containers: refused, never run
-        raise ValueError(
-            f"{path} cannot be read as plain tensors ({type(error).__name__}); give the encoder.pt export "
-            "written next to the checkpoints, or a policy checkpoint"
-        ) from error
-    if isinstance(blob, dict) and "encoder_export" in blob:
-        blob = blob["encoder_export"]
-    if isinstance(blob, dict) and blob.get("format") == EXPORT_FORMAT:
-        encoder = LiftedPointEncoder.from_config(blob["config"])
-        state = blob["state_dict"]
-    elif isinstance(blob, dict) and "encoder_class" in blob and "state_dict" in blob:
-        classes = {f"{c.__module__}.{c.__qualname__}": c for c in (LiftedPointEncoder, PointNetEncoder)}
-        if blob["encoder_class"] not in classes:
-            raise ValueError(f"{path}: encoder class {blob['encoder_class']!r} is not one of {', '.join(classes)}")
-        encoder = classes[blob["encoder_class"]].from_config(blob["encoder_config"])
-        state = {k.removeprefix("encoder."): v for k, v in blob["state_dict"].items() if k.startswith("encoder.")}
-    else:
-        raise ValueError(f"{path} is not a lift3dvla encoder export, GC-MAE checkpoint or policy checkpoint")
-    try:
-        encoder.load_state_dict(state)
-    except RuntimeError as error:
-        raise ValueError(f"{path}: weights do not match their own config: {str(error).splitlines()[0]}") from error
-    return encoder.eval()

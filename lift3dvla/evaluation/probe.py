@@ -5,8 +5,8 @@ A ridge regression from frozen per-frame features to positions recorded by the s
 held-out episodes. Minutes on a CPU, against hours of rollouts: a cheap screen for representations.
 
 Features, each by name: "pooled" (the encoder's own pooling: the ViT's CLS token, PointNet's
-max-pool), "mean" (the mean of the output tokens). Targets: slices of the 39-D MetaWorld
-observation (``PROBE_TARGETS``).
+max-pool), "mean", "max" and "mean_max" (the policy's ``pooling`` options of the same names, over
+the output tokens). Targets: slices of the 39-D MetaWorld observation (``PROBE_TARGETS``).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from torch import nn
 
 from lift3dvla.data.datamodules import split_episodes
 from lift3dvla.data.store import DemoStore
+from lift3dvla.models.encoder import Pooling
 
 # name -> the entries of MetaWorld's observation vector (lift3dvla.envs.metaworld_env.ENV_STATE_DIM).
 PROBE_TARGETS: dict[str, slice] = {
@@ -26,7 +27,8 @@ PROBE_TARGETS: dict[str, slice] = {
     "object": slice(4, 7),  # the first object's position
     "goal": slice(36, 39),  # the goal position
 }
-FEATURES = ("pooled", "mean")
+# probe feature -> the EncoderOutput.pool pooling it reads (the policy's ``pooling`` names)
+FEATURES: dict[str, Pooling] = {"pooled": "encoder", "mean": "mean", "max": "max", "mean_max": "mean_max"}
 AXES = ("x", "y", "z")
 RIDGE_ALPHAS = tuple(10.0**k for k in range(-3, 5))
 
@@ -70,8 +72,8 @@ def encode_frames(encoder: nn.Module, store: DemoStore, frames: np.ndarray, batc
         for start in range(0, len(frames), batch_size):
             points = torch.from_numpy(store.read("point_cloud", frames[start : start + batch_size])).float().to(device)
             encoded = encoder(points, pose.expand(len(points), 4, 4))
-            out["pooled"].append(encoded.pooled)
-            out["mean"].append(encoded.tokens.mean(1))
+            for name, pooling in FEATURES.items():
+                out[name].append(encoded.pool(pooling))
     finally:
         encoder.train(was_training)
     return {name: torch.cat(values).double().cpu().numpy() for name, values in out.items()}

@@ -69,6 +69,9 @@ def evaluate(
     RGB frames."""
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
+    from lift3dvla.evaluation.loading import read_policy_checkpoint
+
+    read_policy_checkpoint(checkpoint)  # a file the workers would refuse is refused here, once
     jobs = [
         (task, episode_seed, max_steps, record_first and s == seeds[0] and i == 0)
         for task in tasks

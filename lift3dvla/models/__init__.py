@@ -1,6 +1,7 @@
 """Neural network modules (plain nn.Modules: no trainer logic)."""
 
 from lift3dvla.models.encoder import DEFAULT_WORKSPACE, EncoderOutput, LiftedPointEncoder
+from lift3dvla.models.files import load_encoder, load_lifted_encoder, read_weights_file
 from lift3dvla.models.heads import MLPActionHead
 from lift3dvla.models.lifting import VirtualPlaneEmbedding, face_coordinates
 from lift3dvla.models.pointnet import PointNetEncoder
@@ -16,4 +17,7 @@ __all__ = [
     "PointTokens",
     "VirtualPlaneEmbedding",
     "face_coordinates",
+    "load_encoder",
+    "load_lifted_encoder",
+    "read_weights_file",
 ]

@@ -20,11 +20,33 @@ DEFAULT_WORKSPACE = METAWORLD_WORKSPACE
 EXPORT_FORMAT = "lift3dvla.encoder/1"
 
 
+Pooling = Literal["encoder", "mean", "max", "mean_max"]
+POOLINGS = ("encoder", "mean", "max", "mean_max")
+
+
 class EncoderOutput(NamedTuple):
     """tokens: (B, T, D) per-token features (no prefix tokens); pooled: (B, D) the backbone's pooling."""
 
     tokens: torch.Tensor
     pooled: torch.Tensor
+
+    def pool(self, pooling: Pooling) -> torch.Tensor:
+        """One feature per observation: "encoder" (the backbone's own: the ViT's CLS token, PointNet's
+        max-pool), "mean" or "max" over the tokens, or "mean_max" (both, concatenated: 2 D)."""
+        if pooling == "encoder":
+            return self.pooled
+        if pooling == "mean":
+            return self.tokens.mean(1)
+        if pooling == "max":
+            return self.tokens.amax(1)
+        if pooling == "mean_max":
+            return torch.cat([self.tokens.mean(1), self.tokens.amax(1)], dim=-1)
+        raise ValueError(f"pooling must be one of {', '.join(POOLINGS)}, got {pooling!r}")
+
+
+def pooled_dim(embed_dim: int, pooling: Pooling) -> int:
+    """The width of ``EncoderOutput.pool(pooling)`` for tokens of width ``embed_dim``."""
+    return 2 * embed_dim if pooling == "mean_max" else embed_dim
 
 
 class LiftedPointEncoder(nn.Module):
@@ -156,7 +178,7 @@ class LiftedPointEncoder(nn.Module):
         return EncoderOutput(x[:, self.vit.num_prefix_tokens :], self.vit.forward_head(x, pre_logits=True))
 
     def export(self) -> dict:
-        """The encoder alone: its weights and the config that rebuilds it (``load`` reads this)."""
+        """The encoder alone: its weights and the config that rebuilds it (``lift3dvla.models.load_encoder`` reads this)."""
         return {"format": EXPORT_FORMAT, "config": dict(self.config), "state_dict": self.state_dict()}
 
     def save_export(self, path: str | Path) -> None:
@@ -170,38 +192,4 @@ class LiftedPointEncoder(nn.Module):
         encoder.fixed_grid = config.get("pretrained_path") is None
         encoder.config["pretrained_path"] = config.get("pretrained_path")
         encoder.set_trainable(config.get("trainable", "all"))
-        return encoder
-
-    @classmethod
-    def load(
-        cls,
-        path: str | Path,
-        trainable: Trainable | None = None,
-        lora_rank: int | None = None,
-        lora_alpha: float | None = None,
-        lora_dropout: float = 0.0,
-    ) -> "LiftedPointEncoder":
-        """Rebuild an encoder from an export (``save_export``) or from a GC-MAE Lightning checkpoint.
-
-        For fine-tuning, ``lora_rank`` adds LoRA to an encoder that has none (the paper's r = 2) and
-        ``trainable`` redeclares what learns; everything else comes from the export.
-        """
-        blob = torch.load(path, map_location="cpu", weights_only=False)
-        if isinstance(blob, dict) and "encoder_export" in blob:  # a Lightning checkpoint of stage 1
-            blob = blob["encoder_export"]
-        if not isinstance(blob, dict) or blob.get("format") != EXPORT_FORMAT:
-            raise ValueError(
-                f"{path} is not a lift3dvla encoder export or GC-MAE checkpoint (expected format {EXPORT_FORMAT!r})"
-            )
-        encoder = cls.from_config(blob["config"])
-        try:
-            encoder.load_state_dict(blob["state_dict"])
-        except RuntimeError as err:
-            raise ValueError(f"{path}: weights do not match their own config: {str(err).splitlines()[0]}") from err
-        if lora_rank:
-            if encoder.config["lora_rank"]:
-                raise ValueError(f"{path} already has LoRA (rank {encoder.config['lora_rank']}); leave lora_rank unset")
-            add_lora(encoder.vit, lora_rank, lora_alpha, lora_dropout)
-            encoder.config.update(lora_rank=lora_rank, lora_alpha=lora_alpha, lora_dropout=lora_dropout)
-        encoder.set_trainable(trainable or encoder.trainable)
         return encoder

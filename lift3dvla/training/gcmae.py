@@ -103,5 +103,5 @@ class GCMAE(LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # The encoder alone, with its config, inside every checkpoint: stage 2 loads it by path
-        # (LiftedPointEncoder.load) without knowing about GC-MAE or its decoders.
+        # (lift3dvla.models.load_lifted_encoder) without knowing about GC-MAE or its decoders.
         checkpoint["encoder_export"] = self.encoder.export()

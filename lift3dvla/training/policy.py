@@ -12,11 +12,10 @@ from lightning.pytorch import LightningModule
 from torch import nn
 
 from lift3dvla.data.normalize import Normalizer
-from lift3dvla.models import LiftedPointEncoder, MLPActionHead, PointNetEncoder
-from lift3dvla.models.encoder import Trainable
+from lift3dvla.models import LiftedPointEncoder, MLPActionHead, PointNetEncoder, load_lifted_encoder
+from lift3dvla.models.encoder import POOLINGS, Pooling, Trainable, pooled_dim
 
 Observation = Literal["points", "rgb"]
-Pooling = Literal["encoder", "mean"]
 
 
 class PolicyMixin:
@@ -197,13 +196,13 @@ class SingleTaskPolicy(DemonstrationPolicy):
         super().__init__()
         if observation not in ("points", "rgb"):
             raise ValueError(f"observation must be 'points' or 'rgb', got {observation!r}")
-        if pooling not in ("encoder", "mean"):
-            raise ValueError(f"pooling must be 'encoder' or 'mean', got {pooling!r}")
+        if pooling not in POOLINGS:
+            raise ValueError(f"pooling must be one of {', '.join(POOLINGS)}, got {pooling!r}")
         _check_execute_steps(execute_steps, horizon)
         # The encoder is rebuilt from the config stored with each checkpoint (load_policy), not from hparams.
         self.save_hyperparameters(ignore=["encoder"])
         if encoder_path is not None:
-            encoder = LiftedPointEncoder.load(encoder_path, trainable=encoder_trainable, lora_rank=lora_rank or None)
+            encoder = load_lifted_encoder(encoder_path, trainable=encoder_trainable, lora_rank=lora_rank or None)
         elif encoder is None:
             encoder = PointNetEncoder() if observation == "points" else None
         if encoder is None:
@@ -216,7 +215,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
 
     def make_head(self, state_dim: int, action_dim: int) -> MLPActionHead:
         h = self.hparams
-        return MLPActionHead(self.encoder.embed_dim + state_dim, action_dim, h.horizon, h.hidden_dim, h.num_layers)
+        return MLPActionHead(pooled_dim(self.encoder.embed_dim, h.pooling) + state_dim, action_dim, h.horizon, h.hidden_dim, h.num_layers)
 
     def needs_images(self) -> bool:
         return self.hparams.observation == "rgb"
@@ -227,8 +226,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
             out = self.encoder.forward_image(self.encoder.normalize_images(batch["rgb"]))
         else:
             out = self.encoder(batch["point_cloud"].float(), batch["camera_to_world"].float())
-        pooled = out.tokens.mean(1) if self.hparams.pooling == "mean" else out.pooled
-        return torch.cat([pooled, self.state_normalizer(batch["state"].float())], dim=-1)
+        return torch.cat([out.pool(self.hparams.pooling), self.state_normalizer(batch["state"].float())], dim=-1)
 
     def predict_action_chunk(self, batch: dict) -> torch.Tensor:
         """(B, H, A) actions in the environment's units."""

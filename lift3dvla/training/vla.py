@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from lift3dvla.models import LiftedPointEncoder
+from lift3dvla.models import LiftedPointEncoder, load_lifted_encoder
 from lift3dvla.models.encoder import Trainable
 from lift3dvla.models.language import InstructionTokenizer, add_llm_lora, build_llm
 from lift3dvla.models.vla import LayerwiseActionModel, action_layers, step_groups
@@ -81,7 +81,7 @@ class LayerwiseVLA(DemonstrationPolicy):
             raise ValueError(f"llm_lora_rank must be >= 0 (0: full fine-tuning), got {llm_lora_rank}")
         self.save_hyperparameters(ignore=["encoder"])
         if encoder_path is not None:
-            encoder = LiftedPointEncoder.load(encoder_path, trainable=encoder_trainable, lora_rank=lora_rank or None)
+            encoder = load_lifted_encoder(encoder_path, trainable=encoder_trainable, lora_rank=lora_rank or None)
         if not isinstance(encoder, LiftedPointEncoder):
             raise ValueError("LayerwiseVLA needs a stage-1 encoder: set encoder_path (encoder.pt) or encoder (LiftedPointEncoder)")
         if image_tokens and not encoder.config.get("image_path"):

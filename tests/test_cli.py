@@ -47,3 +47,58 @@ def test_debug_shows_the_traceback(monkeypatch):
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])
     with pytest.raises(ValueError, match="execute_steps"):
         main([*FIT, "--model.init_args.execute_steps", "3"])
+
+
+@pytest.fixture(scope="module")
+def reach_policy(small_store_dir, tmp_path_factory):
+    """A policy checkpoint trained (one step) on reach only."""
+    from lightning.pytorch import Trainer
+
+    from lift3dvla.data import ActionChunkDataModule
+    from lift3dvla.models import PointNetEncoder
+    from lift3dvla.training import SingleTaskPolicy
+
+    out = tmp_path_factory.mktemp("reach-policy")
+    policy = SingleTaskPolicy(encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32)
+    trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False, default_root_dir=out)
+    trainer.fit(policy, datamodule=ActionChunkDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, val_episodes=0.0))
+    trainer.save_checkpoint(out / "policy.ckpt")
+    return out / "policy.ckpt"
+
+
+def _eval(args: list[str], capsys) -> tuple[int, list[str]]:
+    try:
+        code = main(["eval", *args])
+    except SystemExit as exit_:  # argparse's parser.error
+        code = exit_.code
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
+def test_eval_refuses_an_out_it_could_not_write_before_any_rollout(reach_policy, tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    code, err = _eval(["--ckpt", str(reach_policy), "--out", str(tmp_path / "afile" / "eval.json")], capsys)
+    assert code == 2 and "--out: folder" in err[-1] and "cannot be created" in err[-1], err
+    code, err = _eval(["--ckpt", str(reach_policy), "--video-dir", str(tmp_path / "afile" / "gifs"), "--out", str(tmp_path / "e.json")], capsys)
+    assert code == 2 and "--video-dir: folder" in err[-1], err
+    assert not (tmp_path / "e.json").exists()
+
+
+def test_eval_refuses_tasks_the_policy_was_not_trained_on_unless_allowed(reach_policy, tmp_path, capsys):
+    out = tmp_path / "e.json"
+    code, err = _eval(["--ckpt", str(reach_policy), "--tasks", "button-press", "--out", str(out)], capsys)
+    assert code == 2 and "button-press not among the policy's training tasks (reach)" in err[-1], err
+    code, err = _eval(["--ckpt", str(reach_policy), "--tasks", "button-press", "--allow-untrained-tasks", "--episodes", "1",
+                       "--workers", "0", "--max-steps", "2", "--out", str(out), "--no-progress"], capsys)
+    assert code == 0 and out.exists(), err
+
+
+def test_sweep_report_never_prints_a_password_nor_creates_storage(tmp_path, capsys):
+    code = main(["sweep-report", "some-study", "--storage", "postgresql://u:secretpw@127.0.0.1:1/db"])
+    err = capsys.readouterr().err
+    assert code == 2 and "cannot reach the storage" in err and "secretpw" not in err and "***" in err, err
+    missing = tmp_path / "nowhere" / "optuna.db"
+    code = main(["sweep-report", "some-study", "--storage", f"sqlite:///{missing}"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no such database file" in err, err
+    assert not missing.parent.exists()

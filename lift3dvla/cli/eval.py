@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -38,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default="eval.json", help="output JSON file (default eval.json)")
     parser.add_argument("--video-dir", default=None, help="write the first episode of each task as a GIF here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--allow-untrained-tasks", action="store_true",
+                        help="roll out tasks the policy was not trained on (refused without it)")
     return parser
 
 
@@ -54,6 +57,15 @@ def main(argv: list[str]) -> int:
     out = Path(args.out)
     if out.exists() and out.is_dir():
         fail(f"--out {out} is a directory; give a file path such as {out / 'eval.json'}")
+    for flag, folder in (("--out", out.parent), ("--video-dir", Path(args.video_dir) if args.video_dir else None)):
+        if folder is None:
+            continue
+        try:  # the results must have somewhere to go before hours of rollouts
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            fail(f"{flag}: folder {folder} cannot be created ({error.strerror or type(error).__name__})")
+        if not os.access(folder, os.W_OK):
+            fail(f"{flag}: folder {folder} is not writable")
 
     # Checks that need the checkpoint happen here, before any rollout starts.
     import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo)
@@ -68,6 +80,11 @@ def main(argv: list[str]) -> int:
         fail(str(error))
     if not tasks:
         fail("--tasks is needed: the checkpoint does not record its training tasks")
+    trained = list(policy.hparams.get("trained_tasks") or [])
+    untrained = [t for t in tasks if trained and t not in trained]
+    if untrained and not args.allow_untrained_tasks:
+        fail(f"--tasks: {', '.join(untrained)} not among the policy's training tasks ({', '.join(trained)}); "
+             "pass --allow-untrained-tasks to roll them out anyway")
     dims = (policy.hparams.get("state_dim"), policy.hparams.get("action_dim"))
     if dims != (STATE_DIM, ACTION_DIM):
         fail(f"{args.ckpt} has state_dim={dims[0]}, action_dim={dims[1]}; MetaWorld needs {STATE_DIM} and {ACTION_DIM}")

@@ -17,12 +17,12 @@ COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "paper", "prune
 
 
 def load_study(name: str, storage: str) -> optuna.Study:
-    from lift3dvla.sweeps.storage import open_storage
+    from lift3dvla.sweeps.storage import open_storage, redact
 
-    backend = open_storage(storage)
+    backend = open_storage(storage, create=False)
     names = [s.study_name for s in optuna.get_all_study_summaries(backend, include_best_trial=False)]
     if name not in names:
-        raise SweepError(f"no study {name!r} in {storage}; it has: {', '.join(names) or '(none)'}")
+        raise SweepError(f"no study {name!r} in {redact(storage)}; it has: {', '.join(names) or '(none)'}")
     return optuna.load_study(study_name=name, storage=backend)
 
 

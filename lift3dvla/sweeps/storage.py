@@ -43,10 +43,11 @@ def normalize_url(url: str) -> str:
     return parsed.render_as_string(hide_password=False)
 
 
-def open_storage(url: str, heartbeat: int = 30) -> optuna.storages.RDBStorage:
+def open_storage(url: str, heartbeat: int = 30, create: bool = True) -> optuna.storages.RDBStorage:
     """An RDBStorage whose running trials beat every ``heartbeat`` s (stale after 3 beats missed);
-    fails at once, naming the URL, when the database cannot be reached. ``storage.url`` is the
-    normalised URL, the one trial subprocesses get."""
+    fails at once, naming the URL (password hidden), when the database cannot be reached.
+    ``storage.url`` is the normalised URL, the one trial subprocesses get. ``create=False`` (readers
+    such as sweep-report) refuses an SQLite file that does not exist instead of creating it."""
     url = normalize_url(url)
     parsed = sqlalchemy.engine.make_url(url)
     backend = parsed.get_backend_name()
@@ -55,6 +56,8 @@ def open_storage(url: str, heartbeat: int = 30) -> optuna.storages.RDBStorage:
     if backend == "sqlite":
         if not parsed.database or parsed.database == ":memory:":
             raise SweepError(f"--storage {url!r}: an SQLite storage needs a file, e.g. sqlite:///runs/sweeps/optuna.db")
+        if not create and not Path(parsed.database).is_file():
+            raise SweepError(f"--storage {url}: no such database file (lift3dvla sweep creates it); nothing was created")
         Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
         engine_kwargs = {"connect_args": {"timeout": 60}}
     else:

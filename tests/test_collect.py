@@ -77,6 +77,16 @@ def test_bad_crop_flags(tmp_path, capsys):
     assert "--crop-min" in capsys.readouterr().err
 
 
+def test_negative_crop_values_are_taken_as_the_readme_writes_them():
+    from lift3dvla.cli.collect import attach_coordinates, build_parser
+
+    argv = ["--tasks", "reach", "--out", "x", "--crop-min", "-0.5,0.2,0.005", "--crop-max", "0.5,1.0,0.6", "--episodes", "-1"]
+    args = build_parser().parse_args(attach_coordinates(argv))
+    assert tuple(args.crop_min) == (-0.5, 0.2, 0.005) and tuple(args.crop_max) == (0.5, 1.0, 0.6)
+    assert args.episodes == -1  # only the coordinate flags are rewritten (main then refuses -1)
+    assert attach_coordinates(["--crop-min", "-.5,0,0"]) == ["--crop-min=-.5,0,0"]
+
+
 def test_crop_box_that_removes_every_point(tmp_path, capsys):
     start = time.perf_counter()
     code = cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "5,5,5", "--crop-max", "6,6,6", *SMALL_FLAGS])

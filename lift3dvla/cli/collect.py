@@ -79,9 +79,24 @@ class _Bars:
             bar.close()
 
 
+def attach_coordinates(argv: list[str], flags: tuple[str, ...] = ("--crop-min", "--crop-max")) -> list[str]:
+    """``--crop-min -0.5,0.2,0.005`` -> ``--crop-min=-0.5,0.2,0.005``: argparse reads a value that
+    starts with "-" (and is not one plain number) as a flag."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in flags and i + 1 < len(argv) and argv[i + 1][:1] == "-" and argv[i + 1][1:2] in "0123456789.":
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str]) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(attach_coordinates(list(argv)))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     import torch

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures as futures
 import logging
+import math
 import multiprocessing as mp
 import statistics
 import traceback
@@ -139,6 +140,18 @@ def _retry_or_fail(job: tuple, tries: int, pending: list, done) -> None:
         done(EpisodeResult(task, seed, False, None, 0.0, 0, error="the rollout worker process died (crashed twice)"))
 
 
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial rate (95% at z = 1.96): the rates p whose score test
+    |successes / trials - p| <= z sqrt(p (1 - p) / trials) does not reject. Unlike the normal interval
+    it stays inside [0, 1] and is not empty at 0 or ``trials`` successes."""
+    if trials < 1 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials and trials >= 1, got {successes} of {trials}")
+    rate, z2 = successes / trials, z * z
+    centre = (rate + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = z / (1 + z2 / trials) * math.sqrt(rate * (1 - rate) / trials + z2 / (4 * trials * trials))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def summarize(results: list[EpisodeResult], seeds: list[int], episodes: int) -> dict:
     """``per_task``: success rate per evaluation seed, their mean and std; ``overall``: the mean over
     tasks (the paper's protocol: mean over seeds, then over tasks)."""
@@ -150,11 +163,14 @@ def summarize(results: list[EpisodeResult], seeds: list[int], episodes: int) -> 
             mine = [r.success for r in results if r.task == task and r.seed in members]
             rates[str(s)] = sum(mine) / len(mine) if mine else float("nan")
         values = list(rates.values())
+        successes, count = sum(r.success for r in results if r.task == task), sum(1 for r in results if r.task == task)
         per_task[task] = {
             "success_rate_per_seed": rates,
             "success_rate": statistics.fmean(values),
             "std": statistics.pstdev(values) if len(values) > 1 else 0.0,
-            "episodes": sum(1 for r in results if r.task == task),
+            "successes": successes,
+            "wilson_95": list(wilson_interval(successes, count)),
+            "episodes": count,
             "failed_rollouts": sum(1 for r in results if r.task == task and r.error),
         }
     overall = statistics.fmean(t["success_rate"] for t in per_task.values()) if per_task else float("nan")

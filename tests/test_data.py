@@ -238,3 +238,39 @@ def test_notebook_runs_on_a_store(rgb_store_dir, tmp_path):
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
     assert any(o.get("output_type") == "display_data" and "image/png" in o.get("data", {}) for o in outputs)
     assert not any(o.get("output_type") == "error" for o in outputs)
+
+
+def test_scene_augmentation_moves_cloud_state_and_action_together():
+    from lift3dvla.data.augment import augment_scene
+
+    torch.manual_seed(0)
+    batch = {"point_cloud": torch.rand(4, 50, 3), "state": torch.rand(4, 4), "action": torch.rand(4, 2, 4) - 0.5, "task": torch.arange(4)}
+    assert augment_scene(batch, 0.0, 0.0, 0.0) is batch
+    out = augment_scene(batch, 0.05, 0.1, 0.0, torch.Generator().manual_seed(1))
+    for i in range(4):  # brute force: recover each item's scale and offset from its cloud, check state and action
+        p, q = batch["point_cloud"][i], out["point_cloud"][i]
+        factor = (q - q.mean(0)).norm() / (p - p.mean(0)).norm()
+        offset = q.mean(0) - p.mean(0)
+        assert 0.9 - 1e-6 <= factor <= 1.1 + 1e-6 and offset.abs().max() <= 0.05 + 1e-6
+        torch.testing.assert_close(q, (p - p.mean(0)) * factor + p.mean(0) + offset)
+        torch.testing.assert_close(out["state"][i, :3], (batch["state"][i, :3] - p.mean(0)) * factor + p.mean(0) + offset)
+        torch.testing.assert_close(out["state"][i, 3:], batch["state"][i, 3:])  # the gripper is not a position
+        torch.testing.assert_close(out["action"][i, :, :3], batch["action"][i, :, :3] * factor)
+        torch.testing.assert_close(out["action"][i, :, 3:], batch["action"][i, :, 3:])
+    assert not torch.allclose(out["point_cloud"], batch["point_cloud"]) and out["task"] is batch["task"]
+    jittered = augment_scene(batch, 0.0, 0.0, 0.01, torch.Generator().manual_seed(2))
+    assert 0.008 < (jittered["point_cloud"] - batch["point_cloud"]).std() < 0.012
+    torch.testing.assert_close(jittered["state"], batch["state"])
+
+
+def test_augmentation_applies_to_training_batches_only_and_refuses_bad_values(small_store_dir):
+    from types import SimpleNamespace
+
+    with pytest.raises(ValueError, match=r"augment_shift must be in \[0, 0.2\]"):
+        ActionChunkDataModule(str(small_store_dir), "reach", augment_shift=-0.1)
+    dm = ActionChunkDataModule(str(small_store_dir), "reach", num_points=64, augment_shift=0.05)
+    batch = {"point_cloud": torch.rand(2, 64, 3), "state": torch.rand(2, 4), "action": torch.rand(2, 4, 4)}
+    dm.trainer = SimpleNamespace(training=False)
+    assert dm.on_after_batch_transfer(batch, 0) is batch
+    dm.trainer = SimpleNamespace(training=True)
+    assert not torch.allclose(dm.on_after_batch_transfer(batch, 0)["point_cloud"], batch["point_cloud"])

@@ -14,6 +14,7 @@ import torch
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
 
+from lift3dvla.data.augment import augment_scene, check_augmentation
 from lift3dvla.data.datasets import ActionChunkDataset, GeometryPairDataset
 from lift3dvla.data.normalize import Normalizer
 from lift3dvla.data.store import DemoStore, store_path
@@ -140,6 +141,9 @@ class ActionChunkDataModule(_DemoDataModule):
     ``state_normalizer`` / ``action_normalizer`` are fitted on the training split's frames only and
     saved in Lightning checkpoints (``state_dict``); ``instructions[i]`` is task i's instruction.
     ``balance_tasks`` draws training items so that every task is equally likely.
+    ``augment_shift`` (metres), ``augment_scale`` (relative) and ``augment_jitter`` (metres) move the
+    scene of each training batch (``lift3dvla.data.augment``; 0: off, the default); validation sees
+    the demonstrations as recorded.
     """
 
     def __init__(
@@ -156,9 +160,14 @@ class ActionChunkDataModule(_DemoDataModule):
         num_points: int = 1024,
         action_dim: int | None = None,
         balance_tasks: bool = False,
+        augment_shift: float = 0.0,
+        augment_scale: float = 0.0,
+        augment_jitter: float = 0.0,
     ) -> None:
         super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points, action_dim)
+        check_augmentation(augment_shift, augment_scale, augment_jitter)
         self.horizon, self.rgb, self.balance_tasks = horizon, rgb, balance_tasks
+        self.augmentation = {"shift": augment_shift, "scale": augment_scale, "jitter": augment_jitter}
         self.state_normalizer: Normalizer | None = None
         self.action_normalizer: Normalizer | None = None
         self.instructions: list[str] = []
@@ -182,6 +191,13 @@ class ActionChunkDataModule(_DemoDataModule):
         self.action_normalizer = Normalizer(actions.shape[1]).fit(actions)
         if self._restored is not None:  # a checkpoint's statistics win over refitting
             self.load_state_dict(self._restored)
+
+    def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
+        """Training batches only: the scene augmentation (``lift3dvla.data.augment``), on the device."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.training:
+            return augment_scene(batch, **self.augmentation)
+        return batch
 
     def _train_sampler(self, dataset: Dataset, generator: torch.Generator) -> WeightedRandomSampler | None:
         if not self.balance_tasks:

@@ -285,3 +285,25 @@ def test_mismatched_or_missing_weights_are_reported(saved_vit, tmp_path):
         LiftedPointEncoder(pretrained_path=str(tmp_path / "missing.pth"))
     with pytest.raises(FileNotFoundError, match="holds no weights"):
         LiftedPointEncoder(pretrained_path=str(tmp_path))
+
+
+def test_stage_two_lora_on_an_encoder_with_stage_one_lora_merges_it_first(tmp_path):
+    from lift3dvla.models import load_lifted_encoder
+
+    torch.manual_seed(0)
+    encoder = LiftedPointEncoder(depth=2, num_groups=8, group_size=8, lora_rank=8, trainable="lora")
+    for name, param in encoder.named_parameters():
+        if "lora_B" in name:  # peft starts B at zero: give the stage-1 adapters an effect to keep
+            param.data.normal_(0, 0.5)
+    encoder.eval()
+    points, camera = torch.rand(2, 64, 3) - 0.5, torch.eye(4).expand(2, 4, 4)
+    reference = encoder(points, camera).tokens
+    encoder.save_export(tmp_path / "encoder.pt")
+    stage2 = load_lifted_encoder(tmp_path / "encoder.pt", lora_rank=2, trainable="lora").eval()
+    torch.testing.assert_close(stage2(points, camera).tokens, reference, atol=1e-4, rtol=1e-4)
+    ranks = {p.shape[0] for n, p in stage2.named_parameters() if "lora_A" in n}
+    assert ranks == {2} and stage2.config["lora_rank"] == 2
+    assert {n for n, p in stage2.named_parameters() if p.requires_grad} == {n for n, _ in stage2.named_parameters() if "lora_" in n}
+    kept = load_lifted_encoder(tmp_path / "encoder.pt").eval()  # no lora_rank: stage 1's adapters stay
+    assert {p.shape[0] for n, p in kept.named_parameters() if "lora_A" in n} == {8}
+    torch.testing.assert_close(kept(points, camera).tokens, reference)

@@ -10,6 +10,7 @@ from typing import Literal
 import timm
 import torch
 from peft import LoraConfig, inject_adapter_in_model
+from peft.tuners.lora import LoraLayer
 from timm.layers import build_sincos2d_pos_embed
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
@@ -116,6 +117,17 @@ def positional_grid(model: VisionTransformer) -> torch.Tensor:
     grid_h, grid_w = model.patch_embed.grid_size
     prefix = 0 if model.no_embed_class else model.num_prefix_tokens
     return model.pos_embed[0, prefix:].reshape(grid_h, grid_w, -1).permute(2, 0, 1)
+
+
+def merge_lora(model: nn.Module) -> nn.Module:
+    """Fold every LoRA update into its base weight and remove the adapters (peft's merge), in place:
+    the model computes the same function with plain layers, ready for new adapters."""
+    for name, module in list(model.named_modules()):
+        if isinstance(module, LoraLayer):
+            module.merge()
+            parent, _, child = name.rpartition(".")
+            setattr(model.get_submodule(parent) if parent else model, child, module.get_base_layer())
+    return model
 
 
 def add_lora(model: nn.Module, rank: int, alpha: float | None = None, dropout: float = 0.0) -> nn.Module:

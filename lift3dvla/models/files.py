@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from lift3dvla.models.backbone import add_lora
+from lift3dvla.models.backbone import add_lora, merge_lora
 from lift3dvla.models.encoder import EXPORT_FORMAT, LiftedPointEncoder, Trainable
 from lift3dvla.models.pointnet import PointNetEncoder
 
@@ -97,15 +97,17 @@ def load_lifted_encoder(
 ) -> LiftedPointEncoder:
     """A lifted encoder from any file ``load_encoder`` reads, ready for fine-tuning (train mode).
 
-    ``lora_rank`` adds LoRA to an encoder that has none (the paper's r = 2) and ``trainable``
-    redeclares what learns; everything else comes from the file.
+    ``lora_rank`` gives the encoder fresh LoRA of that rank (the paper's r = 2): adapters it already has
+    (stage 1 on a pretrained backbone: GC-MAE's rank 8) are first merged into the weights, as the
+    paper fine-tunes the pretrained encoder with a new rank. Unset, the file's adapters stay and
+    keep learning. ``trainable`` redeclares what learns; everything else comes from the file.
     """
     encoder = load_encoder(path)
     if not isinstance(encoder, LiftedPointEncoder):
         raise ValueError(f"{path} holds a {type(encoder).__name__}, not a lifted encoder (LiftedPointEncoder)")
     if lora_rank:
         if encoder.config["lora_rank"]:
-            raise ValueError(f"{path} already has LoRA (rank {encoder.config['lora_rank']}); leave lora_rank unset")
+            merge_lora(encoder.vit)
         add_lora(encoder.vit, lora_rank, lora_alpha, lora_dropout)
         encoder.config.update(lora_rank=lora_rank, lora_alpha=lora_alpha, lora_dropout=lora_dropout)
     encoder.set_trainable(trainable or encoder.trainable)

@@ -17,7 +17,7 @@ import zarr
 from conftest import small_config
 
 from lift3dvla.cli import main as cli
-from lift3dvla.data.collect import CollectConfig, collect
+from lift3dvla.data.collect import CollectConfig, check_output_dir, collect
 from lift3dvla.data.store import (
     CorruptStoreError,
     DemoStore,
@@ -246,6 +246,82 @@ def test_sigkill_mid_write_then_rerun_gives_exactly_n_whole_episodes(small_store
     # Interrupted and resumed, the store holds what an uninterrupted collection with the seed holds.
     for name in ("point_cloud", "env_state"):
         np.testing.assert_array_equal(store.read(name, slice(0, small_store.num_frames)), small_store.read(name, slice(None)), err_msg=name)
+
+
+def test_a_store_is_whole_or_absent_whenever_its_creation_is_killed(small_store, tmp_path, monkeypatch):
+    from lift3dvla.data import store as store_module
+    from lift3dvla.data.store import creating_path
+
+    class Killed(BaseException):  # not an Exception: no handler of ours catches it, as none sees a SIGKILL
+        pass
+
+    real_replace = os.replace
+    layout, attrs = small_store.layout, dict(small_store.attrs)
+    moment = 0
+    while True:  # die at the 1st, 2nd, ... file write of a creation (zarr writes each through os.replace)
+        moment += 1
+        calls = []
+
+        def replace(src, dst, *args, **kwargs):
+            calls.append(src)
+            if len(calls) == moment:
+                raise Killed
+            return real_replace(src, dst, *args, **kwargs)
+
+        out = tmp_path / f"moment{moment}"
+        path = store_path(out, "reach")
+        monkeypatch.setattr(store_module.os, "replace", replace)
+        try:
+            DemoStore.create(path, layout, attrs)
+            finished = True
+        except Killed:
+            finished = False
+        monkeypatch.undo()
+        if finished:
+            break
+        assert not path.exists(), f"a kill at write {moment} left a partial store"
+        check_output_dir(small_config(out))  # the leftover is not taken for a foreign entry
+        DemoStore.create(path, layout, attrs)  # what the rerun does
+        assert DemoStore.open(path, mode="r+").num_episodes == 0 and not creating_path(path).exists()
+    assert moment > 5  # every array's metadata and the final rename were each a moment
+
+    # End to end: killed just before the rename, the rerun of collect gives the uninterrupted store.
+    out = tmp_path / "collect"
+    path = store_path(out, "reach")
+
+    def killed_at_rename(src, dst, *args, **kwargs):
+        if Path(src) == creating_path(path):
+            raise Killed
+        return real_replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(store_module.os, "replace", killed_at_rename)
+    with pytest.raises(Killed):
+        collect(small_config(out))
+    monkeypatch.undo()
+    assert not path.exists() and creating_path(path).is_dir()
+    collect(small_config(out))
+    store = DemoStore.open(path)
+    assert_whole(store, small_store.num_episodes)
+    np.testing.assert_array_equal(store.read("point_cloud", slice(None)), small_store.read("point_cloud", slice(None)))
+
+
+@pytest.mark.slow
+def test_sigkill_in_the_first_milliseconds_of_a_store_then_rerun_succeeds(small_store, tmp_path):
+    command = [sys.executable, "-m", "lift3dvla.cli", "collect", "--episodes", "3", *SMALL_FLAGS]
+    rng = np.random.default_rng(0)
+    for attempt in range(4):
+        out = tmp_path / f"out{attempt}"
+        process = subprocess.Popen([*command, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (out.is_dir() and any(out.iterdir())):  # the store's first byte
+            time.sleep(0.001)
+        time.sleep(float(rng.uniform(0.0, 0.02)))
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait()
+        rerun = subprocess.run([*command, "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert rerun.returncode == 0, rerun.stderr[-2000:]
+        np.testing.assert_array_equal(DemoStore.open(store_path(out, "reach")).read("point_cloud", slice(None)),
+                                      small_store.read("point_cloud", slice(None)))
 
 
 def test_uncommitted_tail_is_invisible_then_truncated(small_store_dir, tmp_path):

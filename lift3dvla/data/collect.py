@@ -169,7 +169,12 @@ def check_output_dir(config: CollectConfig, repair: bool = False) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} exists and is not a directory; choose another output path")
     if out.is_dir():
-        foreign = sorted(entry.name for entry in out.iterdir() if not (entry.name.endswith(".zarr") and is_demo_store(entry)))
+        foreign = sorted(
+            entry.name
+            for entry in out.iterdir()
+            if not (entry.name.endswith(".zarr") and is_demo_store(entry))
+            and not (entry.name.startswith(".") and entry.name.endswith(".zarr.creating"))  # a killed creation
+        )
         if foreign:
             shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
             raise FileExistsError(

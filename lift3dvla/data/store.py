@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import re
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -111,6 +112,12 @@ def store_path(out: str | os.PathLike, task: str) -> Path:
     return Path(out) / f"{task}.zarr"
 
 
+def creating_path(path: str | os.PathLike) -> Path:
+    """Where ``DemoStore.create`` builds a store before renaming it to ``path``: ``.<task>.zarr.creating``."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.creating")
+
+
 def is_demo_store(path: str | os.PathLike) -> bool:
     """Whether ``path`` looks like one of our stores (a zarr group whose attributes name our format)."""
     try:
@@ -158,11 +165,20 @@ class DemoStore:
 
     @classmethod
     def create(cls, path: str | os.PathLike, layout: StoreLayout, attrs: dict[str, Any]) -> DemoStore:
-        """A new, empty store at ``path`` (which must not exist) with the given layout and metadata."""
+        """A new, empty store at ``path`` (which must not exist) with the given layout and metadata.
+
+        It is built under ``creating_path(path)`` and renamed into place once whole, so a kill at any
+        moment leaves either no store or a complete empty one (a leftover is removed by the next create).
+        """
         path = Path(path)
         if path.exists():
             raise FileExistsError(f"{path} already exists; open it with DemoStore.open(path, mode='r+') to append")
-        group = zarr.open_group(str(path), mode="w-", zarr_format=2)
+        building = creating_path(path)
+        if building.exists():  # a creation that was killed: it never held an episode
+            shutil.rmtree(building, ignore_errors=True)  # zarr may still be dropping a temporary file in it
+            if building.exists():
+                shutil.rmtree(building)
+        group = zarr.open_group(str(building), mode="w-", zarr_format=2)
         data, meta = group.require_group("data"), group.require_group("meta")
         for name, (frame_shape, dtype, chunk, codec) in layout.arrays().items():
             data.create_array(name, shape=(0, *frame_shape), chunks=(chunk, *frame_shape), dtype=dtype, compressors=codec)
@@ -178,7 +194,8 @@ class DemoStore:
                 "status": STATUS_COLLECTING,
             }
         )
-        return cls(path, group, "r+")
+        os.replace(building, path)  # atomic on one filesystem: the store appears whole
+        return cls(path, zarr.open_group(str(path), mode="r+"), "r+")
 
     @classmethod
     def open(cls, path: str | os.PathLike, mode: str = "r", allow_incomplete: bool = False) -> DemoStore:

@@ -263,7 +263,7 @@ def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_
     finish(sweep_cli(str(tiny_sweep(tmp_path, small_store_dir, "failing", space=space)), cwd=tmp_path))
     failed, done = trials_of("failing-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
     assert failed.state == TrialState.FAIL and "mask_ratio must be in (0, 1)" in failed.user_attrs["error"]
-    assert "pretrain exited with status 1" in failed.user_attrs["error"]
+    assert "pretrain exited with status 2" in failed.user_attrs["error"]  # 2: a setting refused (lift3dvla fit)
     assert done.state == TrialState.COMPLETE and done.params["mask_ratio"] == 0.5
 
 

@@ -19,8 +19,9 @@ def read_policy_checkpoint(path: str | Path) -> dict:
     are known ones; else a one-line ValueError naming the file (checked before any rollout starts)."""
     checkpoint = read_weights_file(path, "checkpoint")
     if "policy_class" not in checkpoint:
-        kind = "a GC-MAE checkpoint, an encoder" if "encoder_export" in checkpoint else "not a lift3dvla policy checkpoint"
-        raise ValueError(f"checkpoint {path} has no 'policy_class': {kind} (give a policy checkpoint from lift3dvla fit)")
+        kind = "; it is a GC-MAE checkpoint, an encoder" if "encoder_export" in checkpoint else ""
+        raise ValueError(f"checkpoint {path} is not a lift3dvla policy checkpoint (no 'policy_class'){kind}: "
+                         "give a policy checkpoint written by lift3dvla fit")
     for field, classes in (("policy_class", POLICY_CLASSES), ("encoder_class", ENCODER_CLASSES)):
         if checkpoint.get(field) not in classes:
             raise ValueError(f"checkpoint {path}: {field} {checkpoint.get(field)!r} is not one of {', '.join(classes)}")

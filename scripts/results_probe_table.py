@@ -33,8 +33,9 @@ def main() -> None:
     print("| row | feature | " + " | ".join(targets) + " | " + " | ".join(f"{t} ({task})" for task in tasks for t in targets) + " |")
     print("|---|---|" + "---|" * (len(targets) * (1 + len(tasks))))
     for row in sorted(rows, key=lambda r: ORDER.index(r) if r in ORDER else len(ORDER)):
-        for feature in ("mean", "pooled"):
-            per_task = {task: rows[row][task][feature] for task in tasks if task in rows[row]}
+        features = [f for f in ("mean", "pooled", "max", "mean_max") if any(f in r for r in rows[row].values())]
+        for feature in features:  # probes written before max and mean_max existed have the first two only
+            per_task = {task: rows[row][task][feature] for task in tasks if feature in rows[row].get(task, {})}
 
             def mean(values) -> str:
                 finite = [v for v in values if v is not None and np.isfinite(v)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lift3dvla.models import load_encoder
-from lift3dvla.models.files import ENCODER_CLASSES, build_with_weights, read_weights_file
+from lift3dvla.models.files import ENCODER_CLASSES, policy_encoder, read_weights_file
 from lift3dvla.training import LayerwiseVLA, SingleTaskPolicy
 
 # The policy classes a checkpoint may name (looked up here, never imported from the file's words).
@@ -36,8 +36,7 @@ def load_policy(path: str | Path, map_location: str = "cpu"):
     """
     checkpoint = read_policy_checkpoint(path)
     cls = POLICY_CLASSES[checkpoint["policy_class"]]
-    encoder_state = {k.removeprefix("encoder."): v for k, v in checkpoint.get("state_dict", {}).items() if k.startswith("encoder.")}
-    encoder = build_with_weights(ENCODER_CLASSES[checkpoint["encoder_class"]], checkpoint.get("encoder_config"), encoder_state, path)
+    encoder = policy_encoder(checkpoint, path)
     try:
         policy = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, encoder_path=None, encoder=encoder)
     except (RuntimeError, TypeError, KeyError) as error:

@@ -68,6 +68,18 @@ def build_with_weights(cls: type, config: object, state_dict: object, source: st
     return module
 
 
+def policy_encoder(checkpoint: dict, source: str | Path) -> LiftedPointEncoder | PointNetEncoder:
+    """The encoder of a policy checkpoint (``encoder_class``, ``encoder_config`` and the ``encoder.``
+    entries of its ``state_dict``), built from the allow-list and loaded."""
+    if checkpoint.get("encoder_class") not in ENCODER_CLASSES:
+        raise ValueError(f"{source}: encoder class {checkpoint.get('encoder_class')!r} is not one of {', '.join(ENCODER_CLASSES)}")
+    weights = checkpoint.get("state_dict")
+    if not isinstance(weights, dict):
+        raise ValueError(f"{source}: its state_dict is not a dict of tensors (a damaged or foreign file)")
+    state = {k.removeprefix("encoder."): v for k, v in weights.items() if k.startswith("encoder.")}
+    return build_with_weights(ENCODER_CLASSES[checkpoint["encoder_class"]], checkpoint.get("encoder_config"), state, source)
+
+
 def load_encoder(path: str | Path) -> LiftedPointEncoder | PointNetEncoder:
     """The point encoder inside any of our files, in eval mode: an encoder export (``encoder.pt``), a
     GC-MAE checkpoint (its ``encoder_export``), or a policy checkpoint (its lifted or PointNet encoder)."""
@@ -77,10 +89,7 @@ def load_encoder(path: str | Path) -> LiftedPointEncoder | PointNetEncoder:
     if isinstance(blob, dict) and blob.get("format") == EXPORT_FORMAT:
         encoder = build_with_weights(LiftedPointEncoder, blob.get("config"), blob.get("state_dict"), path)
     elif isinstance(blob, dict) and "encoder_class" in blob and "state_dict" in blob:  # a policy checkpoint
-        if blob["encoder_class"] not in ENCODER_CLASSES:
-            raise ValueError(f"{path}: encoder class {blob['encoder_class']!r} is not one of {', '.join(ENCODER_CLASSES)}")
-        state = {k.removeprefix("encoder."): v for k, v in blob["state_dict"].items() if k.startswith("encoder.")}
-        encoder = build_with_weights(ENCODER_CLASSES[blob["encoder_class"]], blob.get("encoder_config"), state, path)
+        encoder = policy_encoder(blob, path)
     else:
         raise ValueError(
             f"{path} is not a lift3dvla encoder export (format {EXPORT_FORMAT!r}), GC-MAE checkpoint or policy checkpoint"

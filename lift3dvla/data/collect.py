@@ -31,6 +31,7 @@ from lift3dvla.data.store import (
     DemoStore,
     IncompatibleStoreError,
     StoreLayout,
+    is_creation_leftover,
     is_demo_store,
     store_path,
 )
@@ -173,7 +174,7 @@ def check_output_dir(config: CollectConfig, repair: bool = False) -> None:
             entry.name
             for entry in out.iterdir()
             if not (entry.name.endswith(".zarr") and is_demo_store(entry))
-            and not (entry.name.startswith(".") and entry.name.endswith(".zarr.creating"))  # a killed creation
+            and not is_creation_leftover(entry)
         )
         if foreign:
             shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")

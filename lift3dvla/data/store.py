@@ -118,6 +118,12 @@ def creating_path(path: str | os.PathLike) -> Path:
     return path.with_name(f".{path.name}.creating")
 
 
+def is_creation_leftover(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is what a killed ``DemoStore.create`` leaves (a ``creating_path``)."""
+    name = Path(path).name
+    return name.startswith(".") and name.endswith(".zarr.creating")
+
+
 def is_demo_store(path: str | os.PathLike) -> bool:
     """Whether ``path`` looks like one of our stores (a zarr group whose attributes name our format)."""
     try:

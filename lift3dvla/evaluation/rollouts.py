@@ -163,7 +163,8 @@ def summarize(results: list[EpisodeResult], seeds: list[int], episodes: int) -> 
             mine = [r.success for r in results if r.task == task and r.seed in members]
             rates[str(s)] = sum(mine) / len(mine) if mine else float("nan")
         values = list(rates.values())
-        successes, count = sum(r.success for r in results if r.task == task), sum(1 for r in results if r.task == task)
+        task_results = [r for r in results if r.task == task]
+        successes, count = sum(r.success for r in task_results), len(task_results)
         per_task[task] = {
             "success_rate_per_seed": rates,
             "success_rate": statistics.fmean(values),
@@ -171,7 +172,7 @@ def summarize(results: list[EpisodeResult], seeds: list[int], episodes: int) -> 
             "successes": successes,
             "wilson_95": list(wilson_interval(successes, count)),
             "episodes": count,
-            "failed_rollouts": sum(1 for r in results if r.task == task and r.error),
+            "failed_rollouts": sum(1 for r in task_results if r.error),
         }
     overall = statistics.fmean(t["success_rate"] for t in per_task.values()) if per_task else float("nan")
     return {"per_task": per_task, "overall": {"success_rate": overall, "tasks": len(per_task), "episodes": len(results)}}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import torch
 from torch import nn
@@ -15,13 +15,13 @@ from lift3dvla.models.tokenizer import PointTokenizer
 from lift3dvla.models.workspace import WorkspaceNormalization
 
 Trainable = Literal["all", "lift3d", "lora+tokenizer", "lora", "none"]
-TRAINABLE_SETS = ("all", "lift3d", "lora+tokenizer", "lora", "none")
+TRAINABLE_SETS = get_args(Trainable)
 DEFAULT_WORKSPACE = METAWORLD_WORKSPACE
 EXPORT_FORMAT = "lift3dvla.encoder/1"
 
 
 Pooling = Literal["encoder", "mean", "max", "mean_max"]
-POOLINGS = ("encoder", "mean", "max", "mean_max")
+POOLINGS = get_args(Pooling)
 
 
 class EncoderOutput(NamedTuple):

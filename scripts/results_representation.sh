@@ -45,11 +45,14 @@ probe() {  # probe ROW ENCODER [tasks]
   log "probe $1"
   "${CLI[@]}" probe --encoder "$2" --data-dir "$DATA" --tasks "${3:-$PROBE_TASKS}" --out "$json"
 }
+# This section's policies keep the preset's settings of its time: CLS (or PointNet's max) pooling and a
+# constant learning rate (the preset has since moved to mean_max, all and cosine: "Stage-2 budget").
 policy() {  # policy VERSION TASK [overrides...]: a resumable mlp-cpu fit into runs/policy-mlp-cpu/VERSION
   local version=$1 task=$2; shift 2
   if [ ! -f "runs/policy-mlp-cpu/$version/done" ]; then
     log "fit policy $version"
     "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml --data.init_args.data_dir "$DATA" --data.init_args.tasks "$task" \
+      --model.init_args.pooling encoder --model.init_args.lr_schedule constant \
       --trainer.logger.init_args.version "$version" --trainer.enable_progress_bar false "$@" --ckpt_path last
     touch "runs/policy-mlp-cpu/$version/done"
   fi

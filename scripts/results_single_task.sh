@@ -1,59 +1,117 @@
 #!/usr/bin/env bash
-# The single-task table of docs/results.md: Lift3D-VLA-dagger (GC-MAE encoder, frozen, LoRA r = 2) beside
-# the PointNet baseline, both with configs/policy/mlp-cpu.yaml on the same 20 demonstrations per task.
+# The single-task table of docs/results.md, under one protocol: for each task, row and training seed, one
+# configs/policy/mlp-cpu.yaml fit on the same 20 demonstrations (runs/data/paper13) with the same stage-1
+# encoder (runs/gcmae-cpu/paper13, from scripts/results_representation.sh) and the same budget, no rollouts
+# during the fit and its last checkpoint kept (configs/policy/val-curves.yaml: validation loss every epoch);
+# each kept checkpoint scored by 50 rollouts, 25 on each of evaluation seeds 1 and 2, which no choice of
+# checkpoint or setting has seen (stage-2 settings are chosen on seeds 3 and 4: scripts/results_stage2.sh).
 #
-#   bash scripts/results_single_task.sh        # RESULTS_DIR=runs/results RESULTS_TASKS=a,b,c RESULTS_ROWS=... to change
+#   bash scripts/results_single_task.sh        # then: python scripts/results_table.py docs/results/single-task
+#   RESULTS_TASKS=shelf-place RESULTS_ROWS=pointnet,lift3d RESULTS_SEEDS=0,1,2 bash scripts/results_single_task.sh
 #
-# Rows: lift3d (the head reads the encoder's CLS token, as in the paper), pointnet, and lift3d-mean (the
-# same encoder, the head reads the mean of its point tokens: --model.init_args.pooling mean).
-#
-# 1. collect 20 demonstrations per task; 2. one GC-MAE pretraining on all of them (configs/gcmae/cpu.yaml);
-# 3. per task and encoder: fit with rollouts on evaluation seed 0 (10 episodes at epochs 5 and 10; the
-# best checkpoint is kept), then 25 rollouts of that checkpoint on evaluation seed 1, which no checkpoint
-# choice has seen; 4. the markdown table (scripts/results_table.py). Rerunning skips what is done.
+# Rows: lift3d (the GC-MAE encoder with the preset's LoRA rank, trainable set and pooling), lift3d-scratch
+# (the same architecture fresh, with the same LoRA, trainable set and pooling), pointnet (its own max-pool);
+# and for choosing settings, <trainable set>-<pooling> on the GC-MAE encoder (e.g. all-mean_max),
+# scratch-<set>[-g256]-<pooling> (a fresh encoder without LoRA; g256: 256 groups of 16 points); any row
+# may end in +cosine (lr decayed to 0), +constant, +ema (the weights' moving average, decay 0.99, is
+# checkpointed). Every other setting is the preset's. RESULTS_SEEDS: training seeds (seed_everything;
+# the demonstrations and their split stay fixed). Runs: runs/policy-mlp-cpu/<prefix><row>-<task>[-s<seed>]
+# (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json. Rerunning skips what is done; fits
+# resume from last.ckpt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-R=${RESULTS_DIR:-runs/results}
 PYTHON=${PYTHON:-.venv/bin/python}
+DATA=${DATA_DIR:-runs/data/paper13}
+OUT=${RESULTS_OUT:-docs/results/single-task}
+PREFIX=${RESULTS_PREFIX:-table-}
 TASKS=${RESULTS_TASKS:-hand-insert,shelf-place,push-wall,button-press,drawer-open,reach}  # hard tasks first
-ROWS=${RESULTS_ROWS:-lift3d,pointnet,lift3d-mean}
-ENCODER="$R/runs/gcmae-cpu/all/checkpoints/encoder.pt"
-row_model() {  # sets `model`: the fit arguments of row $1
-  case $1 in
-    lift3d) model=(--model.init_args.encoder_path "$ENCODER") ;;
-    lift3d-mean) model=(--model.init_args.encoder_path "$ENCODER" --model.init_args.pooling mean) ;;
-    pointnet) model=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder) ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-mean, pointnet)" >&2; exit 2 ;;
-  esac
+ROWS=${RESULTS_ROWS:-lift3d,lift3d-scratch,pointnet}
+SEEDS=${RESULTS_SEEDS:-0}
+EVAL_SEEDS=${RESULTS_EVAL_SEEDS:-1,2}
+ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
+PRESET=configs/policy/mlp-cpu.yaml
+preset() { "$PYTHON" -c "import yaml; print(yaml.safe_load(open('$PRESET'))['model']['init_args']['$1'])"; }
+TRAINABLE=$(preset encoder_trainable) LORA_RANK=$(preset lora_rank)
+TASK_NAMES=(hand-insert shelf-place push-wall button-press drawer-open reach)
+SELECTION_SEEDS=(3 4)  # seen by scripts/results_stage2.sh; the table's scores must not be
+
+fresh() {  # fresh SET [extra encoder init args]: a fresh lifted encoder with trainable set SET
+  args=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.LiftedPointEncoder
+        --model.init_args.encoder.init_args.trainable "$1" "${@:2}")
 }
-for row in ${ROWS//,/ }; do row_model "$row"; done  # before any long work
+row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...])
+  local base=${1%%+*} modifiers=${1#"${1%%+*}"} trainable_set pooling
+  case $base in
+    lift3d) args=(--model.init_args.encoder_path "$ENCODER"); needs_encoder=1 ;;
+    lift3d-scratch) fresh "$TRAINABLE" --model.init_args.encoder.init_args.lora_rank "$LORA_RANK" ;;  # LoRA too, as lift3d's
+    pointnet) args=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder
+                    --model.init_args.pooling encoder) ;;  # its own max-pool
+    lora-encoder|lora-mean|lora-mean_max|lift3d-mean_max|all-mean|all-mean_max)
+      args=(--model.init_args.encoder_path "$ENCODER" --model.init_args.encoder_trainable "${base%%-*}" --model.init_args.pooling "${base#*-}")
+      needs_encoder=1 ;;
+    scratch-all-mean_max|scratch-all-g256-mean_max|scratch-lora-mean_max)
+      trainable_set=${base#scratch-}; trainable_set=${trainable_set%%-*}; pooling=${base##*-}
+      if [[ $base == *-g256-* ]]; then
+        fresh "$trainable_set" --model.init_args.encoder.init_args.num_groups 256 --model.init_args.encoder.init_args.group_size 16
+      else
+        fresh "$trainable_set"
+      fi
+      args+=(--model.init_args.pooling "$pooling") ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max; each may end in +cosine, +constant, +ema)" >&2; exit 2 ;;
+  esac
+  for modifier in ${modifiers//+/ }; do
+    case $modifier in
+      cosine|constant) args+=(--model.init_args.lr_schedule "$modifier") ;;
+      ema) args+=(--trainer.callbacks+=lightning.pytorch.callbacks.EMAWeightAveraging --trainer.callbacks.decay 0.99) ;;
+      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema)" >&2; exit 2 ;;
+    esac
+  done
+}
+run_name() { name="$PREFIX$1-$2"; [ "$3" = 0 ] || name+="-s$3"; }
+
+# Every value checked before any long work.
+for row in ${ROWS//,/ }; do row_args "$row"; done
+for task in ${TASKS//,/ }; do
+  [[ " ${TASK_NAMES[*]} " == *" $task "* ]] || { echo "RESULTS_TASKS: unknown task '$task' (allowed: ${TASK_NAMES[*]})" >&2; exit 2; }
+done
+for seed in ${SEEDS//,/ } ${EVAL_SEEDS//,/ }; do
+  [[ $seed =~ ^[0-9]+$ ]] || { echo "RESULTS_SEEDS / RESULTS_EVAL_SEEDS: '$seed' is not a non-negative integer" >&2; exit 2; }
+done
+if [ "$OUT" = docs/results/single-task ]; then
+  for seed in ${EVAL_SEEDS//,/ }; do
+    [[ " ${SELECTION_SEEDS[*]} " == *" $seed "* ]] && { echo "RESULTS_EVAL_SEEDS: seed $seed chose stage-2 settings (scripts/results_stage2.sh) and cannot score the table (allowed: any other, the protocol's 1,2)" >&2; exit 2; }
+  done
+fi
+[ -f "$ENCODER" ] || [ -z "${needs_encoder:-}" ] || {
+  echo "the stage-1 encoder $ENCODER is missing: run scripts/results_representation.sh first" >&2; exit 2; }
 CLI=("$PYTHON" -m lift3dvla.cli)
 log() { echo "== $(date +%H:%M:%S) $*"; }
+mkdir -p "$OUT"
 
-log "collect 20 demonstrations of $TASKS"
-"${CLI[@]}" collect --tasks "$TASKS" --episodes 20 --out "$R/data" --seed 0 --workers 2 --no-progress
-
-if [ ! -f "$R/runs/gcmae-cpu/all/done" ]; then
-  log "GC-MAE pretraining on all tasks"
-  "${CLI[@]}" fit -c configs/gcmae/cpu.yaml --data.init_args.data_dir "$R/data" --data.init_args.tasks "$TASKS" \
-    --trainer.logger.init_args.save_dir "$R/runs" --trainer.logger.init_args.version all --ckpt_path last
-  touch "$R/runs/gcmae-cpu/all/done"
-fi
+log "collect 20 demonstrations of the 13 paper tasks into $DATA (done: nothing to do)"
+"${CLI[@]}" collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 --no-rgb --workers 2 --no-progress
 
 for task in ${TASKS//,/ }; do
-  for row in ${ROWS//,/ }; do
-    out="$R/eval/$row-$task.json"
-    [ -f "$out" ] && continue
-    row_model "$row"
-    version="$row-$task"
-    log "fit $version"
-    "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml "${model[@]}" --data.init_args.data_dir "$R/data" \
-      --data.init_args.tasks "$task" --trainer.logger.init_args.save_dir "$R/runs" \
-      --trainer.logger.init_args.version "$version" --trainer.enable_progress_bar false --ckpt_path last
-    best=$(ls -t "$R/runs/policy-mlp-cpu/$version/checkpoints"/best-*.ckpt | head -1)
-    log "eval $best: 25 rollouts on evaluation seed 1"
-    "${CLI[@]}" eval --ckpt "$best" --tasks "$task" --episodes 25 --seeds 1 --workers 2 --out "$out" --no-progress
+  for seed in ${SEEDS//,/ }; do
+    for row in ${ROWS//,/ }; do
+      run_name "$row" "$task" "$seed"
+      run="runs/policy-mlp-cpu/$name"
+      if [ ! -f "$run/done" ]; then
+        row_args "$row"
+        log "fit $name"
+        "${CLI[@]}" fit -c "$PRESET" -c configs/policy/val-curves.yaml "${args[@]}" \
+          --data.init_args.data_dir "$DATA" --data.init_args.tasks "$task" --trainer.logger.init_args.version "$name" \
+          --seed_everything "$seed" --trainer.enable_progress_bar false --ckpt_path last
+        touch "$run/done"
+      fi
+      json="$OUT/$name.json"
+      if [ ! -f "$json" ]; then
+        log "eval $name: 25 rollouts on each of evaluation seeds $EVAL_SEEDS"
+        "${CLI[@]}" eval --ckpt "$run/checkpoints/last.ckpt" --tasks "$task" --episodes 25 --seeds "$EVAL_SEEDS" \
+          --workers 2 --out "$json" --no-progress
+      fi
+    done
   done
 done
 
-"$PYTHON" scripts/results_table.py "$R/eval" --tasks "$TASKS"
+"$PYTHON" scripts/results_table.py "$OUT" --tasks "$TASKS" --prefix "$PREFIX" --rows "$ROWS"

@@ -49,24 +49,6 @@ def test_debug_shows_the_traceback(monkeypatch):
         main([*FIT, "--model.init_args.execute_steps", "3"])
 
 
-@pytest.fixture(scope="module")
-def reach_policy(small_store_dir, tmp_path_factory):
-    """A policy checkpoint trained (one step) on reach only."""
-    from lightning.pytorch import Trainer
-
-    from lift3dvla.data import ActionChunkDataModule
-    from lift3dvla.models import PointNetEncoder
-    from lift3dvla.training import SingleTaskPolicy
-
-    out = tmp_path_factory.mktemp("reach-policy")
-    policy = SingleTaskPolicy(encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32)
-    trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False, default_root_dir=out)
-    trainer.fit(policy, datamodule=ActionChunkDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, val_episodes=0.0))
-    trainer.save_checkpoint(out / "policy.ckpt")
-    return out / "policy.ckpt"
-
-
 def _eval(args: list[str], capsys) -> tuple[int, list[str]]:
     try:
         code = main(["eval", *args])

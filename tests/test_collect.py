@@ -18,6 +18,7 @@ from conftest import small_config
 
 from lift3dvla.cli import main as cli
 from lift3dvla.data.collect import CollectConfig, check_output_dir, collect
+from lift3dvla.data.repair import RepairReport, repair_store, repairing_path, replaced_path
 from lift3dvla.data.store import (
     CorruptStoreError,
     DemoStore,
@@ -349,6 +350,176 @@ def test_truncated_store_is_detected_and_repaired(small_store_dir, tmp_path):
         collect(small_config(tmp_path))  # refuses before any work without --repair
     assert cli(["collect", "--episodes", "3", "--out", str(tmp_path), "--repair", *SMALL_FLAGS]) == 0
     assert_whole(DemoStore.open(path), 3)
+
+
+# 4 reach episodes under a 50-step limit: seeds 1 and 4 need longer and are rejected, so the episodes'
+# seeds (0, 2, 3, 5) are not their indices, and a repair that numbered seeds by episode would show.
+REPAIR = {"episodes": 4, "max_steps": 50}
+REPAIR_FLAGS = [*SMALL_FLAGS, "--episodes", "4", "--max-steps", "50"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_dir(tmp_path_factory):
+    """The store a repair must give back: collected in one uninterrupted run with the ``REPAIR`` config."""
+    out = tmp_path_factory.mktemp("uninterrupted")
+    collect(small_config(out, **REPAIR))
+    store = DemoStore.open(store_path(out, "reach"))
+    assert store.episode_seeds.tolist() == [0, 2, 3, 5] and store.attrs["attempts"] == 6  # the premise above
+    return out
+
+
+def assert_same_as_uninterrupted(path: Path, uninterrupted_dir: Path) -> None:
+    """The store at ``path`` holds what the uninterrupted collection holds: seeds, meta rows and every
+    array, bitwise (a seed fixes a MetaWorld episode exactly, and FPS is deterministic, so no tolerance)."""
+    store, reference = DemoStore.open(path), DemoStore.open(store_path(uninterrupted_dir, "reach"))
+    assert store.episode_seeds.tolist() == reference.episode_seeds.tolist()
+    assert store.episode_ends.tolist() == reference.episode_ends.tolist()
+    assert store.success_steps.tolist() == reference.success_steps.tolist()
+    assert store.array_names == reference.array_names
+    for name in reference.array_names:
+        np.testing.assert_array_equal(store.read(name, slice(None)), reference.read(name, slice(None)), err_msg=name)
+    assert store.attrs["attempts"] == reference.attrs["attempts"] and store.status == "complete"
+
+
+def files(path: Path) -> dict[str, bytes]:
+    return {str(file.relative_to(path)): file.read_bytes() for file in sorted(path.rglob("*")) if file.is_file()}
+
+
+def recorded_seeds(monkeypatch) -> list[int]:
+    """The seeds collection records demonstrations from, from now on."""
+    from lift3dvla.data import collect as collect_module
+
+    seeds, real = [], collect_module.record_demonstration
+
+    def record(env, policy, seed, **kwargs):
+        seeds.append(seed)
+        return real(env, policy, seed=seed, **kwargs)
+
+    monkeypatch.setattr(collect_module, "record_demonstration", record)
+    return seeds
+
+
+def delete_chunk_of_episode_1(path: Path) -> int:
+    """Delete a point_cloud chunk that holds frames of episode 1 (seed 2) only; returns its frame count."""
+    store = DemoStore.open(path)
+    span, per_chunk = store.episode_slice(1), store.array("point_cloud").chunks[0]
+    row = span.start // per_chunk + 1
+    assert span.start <= row * per_chunk and (row + 1) * per_chunk <= span.stop
+    (path / "data" / "point_cloud" / f"{row}.0.0").unlink()
+    return span.stop - span.start
+
+
+def test_repair_keeps_intact_episodes_and_records_the_damaged_one_from_its_seed(uninterrupted_dir, tmp_path, monkeypatch):
+    path = copy_store(store_path(uninterrupted_dir, "reach"), tmp_path)
+    frames = delete_chunk_of_episode_1(path)
+    seeds = recorded_seeds(monkeypatch)
+    [report] = collect(small_config(tmp_path, **REPAIR), repair=True)
+    assert_same_as_uninterrupted(path, uninterrupted_dir)
+    assert seeds == [2]  # only the damaged episode was simulated, from its own seed
+    assert report.repair == RepairReport(intact_seeds=(0, 3, 5), recorded_seeds=(2,), rejected=0, frames=frames)
+    # The store's counts: 4 kept of 6 attempts, the 2 rejected being seeds 1 and 4 of the collection.
+    assert (report.kept, report.attempts, report.rejected, report.frames) == (4, 6, 2, frames)
+    assert [entry.name for entry in tmp_path.iterdir()] == ["reach.zarr"]  # no copy or set-aside store left
+
+
+def test_repair_searches_lost_seeds_in_an_unreadable_chunk(uninterrupted_dir, tmp_path, monkeypatch):
+    path = copy_store(store_path(uninterrupted_dir, "reach"), tmp_path)
+    (path / "meta" / "episode_seed" / "0").write_bytes(b"not a blosc chunk")  # every episode's seed is lost
+    seeds = recorded_seeds(monkeypatch)
+    [report] = collect(small_config(tmp_path, **REPAIR), repair=True)
+    assert_same_as_uninterrupted(path, uninterrupted_dir)
+    # Each episode is the first success after its predecessor's seed, up to the next recorded seed or
+    # the store's attempts: seeds 1 and 4 fail again, and are the repair's only rejections.
+    assert seeds == [0, 1, 2, 3, 4, 5]
+    assert (report.repair.intact_seeds, report.repair.recorded_seeds, report.repair.rejected) == ((), (0, 2, 3, 5), 2)
+    assert (report.kept, report.attempts, report.rejected) == (4, 6, 2)
+
+
+def test_repair_of_an_undamaged_store_changes_nothing(uninterrupted_dir, tmp_path, capsys, monkeypatch):
+    path = copy_store(store_path(uninterrupted_dir, "reach"), tmp_path)
+    before = files(path)
+    seeds = recorded_seeds(monkeypatch)
+    assert cli(["collect", "--out", str(tmp_path), "--repair", *REPAIR_FLAGS]) == 0
+    after = files(path)
+    # Only the recorded command changes, as on any rerun: it names this --out, not the copied store's.
+    attrs_before, attrs_after = json.loads(before.pop(".zattrs")), json.loads(after.pop(".zattrs"))
+    assert attrs_after["collection"].pop("command") == small_config(tmp_path, **REPAIR).command("reach")
+    attrs_before["collection"].pop("command")
+    assert attrs_after == attrs_before and after == before and seeds == []
+    assert "4/4 episodes, 2 rejected of 6 attempts, nothing new to record" in capsys.readouterr().out
+    assert [entry.name for entry in tmp_path.iterdir()] == ["reach.zarr"]
+
+
+@pytest.mark.parametrize("moment", ["copying", "setting aside", "moving in", "deleting"])
+def test_a_killed_repair_loses_nothing_and_its_rerun_gives_the_uninterrupted_store(uninterrupted_dir, tmp_path, monkeypatch, moment):
+    """Killed while the copy fills, at either rename of the swap, or while the damaged store is deleted."""
+    from lift3dvla.data import repair as repair_module
+
+    class Killed(BaseException):  # not an Exception: no handler of ours catches it, as none sees a SIGKILL
+        pass
+
+    path = copy_store(store_path(uninterrupted_dir, "reach"), tmp_path)
+    delete_chunk_of_episode_1(path)
+    damaged, copy, replaced = files(path), repairing_path(path), replaced_path(path)
+    real_append, real_replace, real_rmtree = DemoStore.append_episode, os.replace, shutil.rmtree
+
+    def append(store, *args, **kwargs):
+        if store.num_episodes == 2:  # the copy holds episode 0 and the recorded episode 1
+            raise Killed
+        real_append(store, *args, **kwargs)
+
+    def replace(src, dst, *args, **kwargs):
+        if (moment, Path(src)) in (("setting aside", path), ("moving in", copy)):
+            raise Killed
+        real_replace(src, dst, *args, **kwargs)
+
+    def rmtree(target, *args, **kwargs):
+        if Path(target) == replaced:
+            raise Killed
+        real_rmtree(target, *args, **kwargs)
+
+    if moment == "copying":
+        monkeypatch.setattr(DemoStore, "append_episode", append)
+    monkeypatch.setattr(repair_module.os, "replace", replace)
+    if moment == "deleting":
+        monkeypatch.setattr(repair_module.shutil, "rmtree", rmtree)
+    with pytest.raises(Killed):
+        collect(small_config(tmp_path, **REPAIR), repair=True)
+    monkeypatch.undo()
+
+    # Nothing intact is lost: the damaged store is untouched, at its place or set aside, until the copy holds everything.
+    if moment in ("copying", "setting aside"):
+        assert files(path) == damaged and copy.is_dir()
+    elif moment == "moving in":
+        assert not path.exists() and files(replaced) == damaged and DemoStore.open(copy).num_episodes == 4
+    else:
+        assert_same_as_uninterrupted(path, uninterrupted_dir)
+        assert files(replaced) == damaged
+    check_output_dir(small_config(tmp_path, **REPAIR), repair=True)  # the leftovers are not taken for foreign entries
+
+    # The rerun: --repair continues the copy (no episode recorded twice); once swapped, a plain rerun finishes.
+    seeds = recorded_seeds(monkeypatch)
+    swapped = moment in ("moving in", "deleting")
+    collect(small_config(tmp_path, **REPAIR), repair=not swapped)
+    assert_same_as_uninterrupted(path, uninterrupted_dir)
+    assert seeds == [] and [entry.name for entry in tmp_path.iterdir()] == ["reach.zarr"]
+
+
+def test_a_store_that_cannot_be_repaired_gets_one_line_naming_it(small_store_dir, tmp_path, capsys):
+    path = copy_store(store_path(small_store_dir, "reach"), tmp_path)
+    attrs = json.loads((path / ".zattrs").read_text())
+    del attrs["layout"]  # the arrays' shapes are unknown
+    (path / ".zattrs").write_text(json.dumps(attrs))
+    before = files(path)
+    assert cli(["collect", "--episodes", "3", "--out", str(tmp_path), *SMALL_FLAGS]) == 2
+    assert "--repair" in capsys.readouterr().err
+    assert cli(["collect", "--episodes", "3", "--out", str(tmp_path), "--repair", *SMALL_FLAGS]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and "lacks layout, so it cannot be repaired" in err[0], err
+    assert files(path) == before
+    (path / ".zattrs").write_text('{"format": "lift3dvla-de')  # a half-written attribute file
+    with pytest.raises(CorruptStoreError, match=f"{path}: cannot read the store's metadata.*cannot be repaired"):
+        repair_store(path, record=lambda first, last: None)
 
 
 def test_shortened_arrays_and_bad_metadata_are_detected(small_store_dir, tmp_path):

@@ -20,6 +20,7 @@ from lift3dvla.data import ActionChunkDataModule, DemoStore
 from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.data.store import store_path
 from lift3dvla.envs import MetaWorldPointCloudEnv, make_vector_env
+from lift3dvla.envs.scripted import scripted_policy
 from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
 from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
 from lift3dvla.models import LiftedPointEncoder
@@ -64,6 +65,40 @@ def test_overfit_policy_solves_its_demonstrations(trained, button_store_dir):
     results = [run_episode(policy, env, TASK, int(seed), max_steps=200) for seed in seeds]
     env.close()
     assert sum(r.success for r in results) >= 2, [(r.success, r.steps) for r in results]
+
+
+def test_rollouts_record_how_far_each_got(tmp_path):
+    """shelf-place reports its stages: MetaWorld's scripted policy reaches the block, then grasps it,
+    then succeeds, in that order, and ends near the goal; a policy that never moves reaches none of
+    them. summarize gives the share of rollouts that reached each stage."""
+
+    class Scripted:
+        def __init__(self, env):
+            self.env, self.expert = env, scripted_policy("shelf-place")
+
+        def reset(self):
+            pass
+
+        def act(self, observation):
+            return self.expert.get_action(self.env.last_raw_obs)
+
+    class Still:
+        def reset(self):
+            pass
+
+        def act(self, observation):
+            return np.zeros(4, dtype=np.float32)
+
+    env = MetaWorldPointCloudEnv("shelf-place", num_points=64)
+    expert = run_episode(Scripted(env), env, "shelf-place", seed=7, max_steps=300)
+    still = run_episode(Still(), env, "shelf-place", seed=7, max_steps=20)
+    env.close()
+    assert expert.success, expert
+    assert expert.phases["near_object"] <= expert.phases["grasp_success"] <= expert.first_success_step
+    assert expert.closest_obj_to_target <= 0.07 < still.closest_obj_to_target
+    assert still.phases == {"near_object": None, "grasp_success": None}
+    rates = summarize([expert, still], [0], 2)["per_task"]["shelf-place"]["phase_rates"]
+    assert rates == {"near_object": 0.5, "grasp_success": 0.5}
 
 
 def test_checkpoint_reloads_and_acts_identically(trained):
@@ -226,6 +261,50 @@ def test_precise_batch_norm_gives_validation_the_final_weights_statistics(small_
     assert not torch.allclose(lagging.head.mlp[1].running_mean, reference, rtol=1e-2, atol=1e-3)
     with pytest.raises(ValueError, match="num_batches must be >= 1"):
         PreciseBatchNorm(num_batches=0)
+
+
+def test_fit_refuses_a_lifted_encoder_whose_workspace_is_not_the_stores_crop_box(small_store_dir, tmp_path):
+    """The encoder's features are in its workspace units: stores cropped to another box are refused at
+    setup, naming both boxes; the same encoder with the stores' box trains."""
+    store = DemoStore.open(store_path(small_store_dir, "reach"))
+    crop_min, crop_max = store.attrs["crop_box"]["min"], store.attrs["crop_box"]["max"]
+
+    def fit(workspace_max) -> None:
+        encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8, workspace_min=tuple(crop_min), workspace_max=workspace_max)
+        Trainer(accelerator="cpu", max_steps=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path).fit(
+            SingleTaskPolicy(encoder=encoder, horizon=2), datamodule=datamodule(small_store_dir))
+
+    with pytest.raises(ValueError, match=r"encoder workspace_min=.*workspace_max=\[.*2\.0\] differ from the stores' crop box crop_min="):
+        fit((crop_max[0], crop_max[1], 2.0))
+    fit(tuple(crop_max))
+
+
+def test_cosine_schedule_decays_the_learning_rate_to_zero_over_the_fit(small_store_dir, tmp_path):
+    """lr_schedule "cosine" starts at lr and ends near 0 at the fit's last batch; "constant" keeps lr."""
+
+    class LearningRates(Callback):
+        def __init__(self):
+            self.seen = []
+
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            self.seen.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    def rates(schedule: str) -> list[float]:
+        recorder = LearningRates()
+        Trainer(accelerator="cpu", max_epochs=2, limit_train_batches=4, limit_val_batches=0, logger=False,
+                enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                default_root_dir=tmp_path, callbacks=[recorder]).fit(SingleTaskPolicy(horizon=2, lr=1e-2, lr_schedule=schedule),
+                                          datamodule=datamodule(small_store_dir, batch_size=8))
+        return recorder.seen
+
+    cosine, constant = rates("cosine"), rates("constant")
+    assert len(cosine) == len(constant) == 8
+    assert cosine[0] == pytest.approx(1e-2) and cosine[-1] < 0.1 * 1e-2
+    assert all(later <= earlier for earlier, later in zip(cosine, cosine[1:]))
+    assert constant == [pytest.approx(1e-2)] * len(constant)
+    with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine, got 'step'"):
+        SingleTaskPolicy(lr_schedule="step")
 
 
 def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):

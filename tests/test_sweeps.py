@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import getpass
 import os
+import re
 import shutil
 import signal
 import socket
@@ -77,9 +78,9 @@ def sweep_cli(*args: str, cwd: Path, **kwargs) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kwargs)
 
 
-def finish(process: subprocess.Popen, timeout: float = 600) -> str:
+def finish(process: subprocess.Popen, timeout: float = 600, code: int = 0) -> str:
     out, _ = process.communicate(timeout=timeout)
-    assert process.returncode == 0, out[-4000:]
+    assert process.returncode == code, out[-4000:]
     return out
 
 
@@ -94,6 +95,12 @@ def cells(trials) -> list[str]:
 # --- sweep files -------------------------------------------------------------------------------
 
 
+def _without_preflight(monkeypatch) -> None:
+    """The pre-flight needs each preset's data and files (runs/...), which a fresh tree lacks; the tests
+    of the pre-flight are below."""
+    monkeypatch.setattr("lift3dvla.sweeps.preflight.preflight", lambda sweep, points: None)
+
+
 @pytest.mark.parametrize("path", SWEEP_FILES, ids=lambda p: p.stem)
 def test_every_sweep_file_dry_runs(path, capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
@@ -101,6 +108,7 @@ def test_every_sweep_file_dry_runs(path, capsys, monkeypatch):
     missing = [f for stage in ("pretrain", "finetune") for f in [spec["presets"]["cpu"].get(stage)] if f and not (ROOT / f).exists()]
     if missing:
         pytest.skip(f"{path.name} needs {', '.join(missing)}, not in this tree yet")
+    _without_preflight(monkeypatch)
     assert sweep_main([str(path), "--dry-run"]) == 0
     out = capsys.readouterr().out
     sweep = load_sweep(path)
@@ -134,9 +142,9 @@ def _fails(capsys, argv, *needles):
     return err
 
 
-def test_bad_sweep_files_fail_before_any_trial(tmp_path, capsys, monkeypatch):
+def test_bad_sweep_files_fail_before_any_trial(small_store_dir, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    store = tmp_path / "no-data-needed"
+    store = tmp_path / "no-data-needed"  # each refusal comes before the pre-flight reads the data
     _fails(capsys, [str(tiny_sweep(tmp_path, store, "a", sampel="grid"))], "unknown key(s) sampel", "allowed:")
     bad_key = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_rati", "values": [0.5]}}
     _fails(capsys, [str(tiny_sweep(tmp_path, store, "b", space=bad_key))], "point '0.5'", "mask_rati", "--print_config")
@@ -146,23 +154,24 @@ def test_bad_sweep_files_fail_before_any_trial(tmp_path, capsys, monkeypatch):
     _fails(capsys, [str(tiny_sweep(tmp_path, store, "d", space=empty))], "space.mask_ratio.values is empty")
     _fails(capsys, [str(tiny_sweep(tmp_path, store, "e", space={}))], "space is empty")
     unreachable = "postgresql://sweeper:secret@127.0.0.1:1/optuna"
-    err = _fails(capsys, [str(tiny_sweep(tmp_path, store, "f")), "--storage", unreachable], "cannot reach the storage")
+    err = _fails(capsys, [str(tiny_sweep(tmp_path, small_store_dir, "f")), "--storage", unreachable], "cannot reach the storage")
     assert "secret" not in err
     assert not (tmp_path / "runs").exists()  # nothing ran, nothing was written
 
 
-def test_a_study_name_clash_with_another_search_space_is_refused(tmp_path, capsys, monkeypatch):
+def test_a_study_name_clash_with_another_search_space_is_refused(small_store_dir, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     url = f"sqlite:///{tmp_path / 'optuna.db'}"
-    open_study(load_sweep(tiny_sweep(tmp_path, tmp_path, "first", study="clash")), open_storage(url))
+    open_study(load_sweep(tiny_sweep(tmp_path, small_store_dir, "first", study="clash")), open_storage(url))
     other = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 0.6]}}
-    _fails(capsys, [str(tiny_sweep(tmp_path, tmp_path, "second", study="clash", space=other)), "--storage", url],
+    _fails(capsys, [str(tiny_sweep(tmp_path, small_store_dir, "second", study="clash", space=other)), "--storage", url],
            "study 'clash'", "different sweep definition", "space", "delete-study")
     assert trials_of("clash", url) == []
 
 
 def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
+    _without_preflight(monkeypatch)
     argv = ["sweeps/mask_ratio.yaml", "--dry-run", "--points", "0.2,0.9", "--seeds", "1", "--set", "pretrain.trainer.max_steps=7",
             "--set", "evaluate.episodes=3"]
     assert sweep_main(argv) == 0
@@ -179,6 +188,86 @@ def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch):
     _fails(capsys, argv[:2] + ["--points", "0.25"], "unknown point(s) 0.25", "0.2, 0.3")
     _fails(capsys, argv[:2] + ["--seeds", "5"], "--seeds", "[0, 1, 2]")
     _fails(capsys, argv[:2] + ["--seeds", "a"], "--seeds must be comma-separated integers")
+
+
+# --- the pre-flight: each stage built before any trial ---------------------------------------------
+
+
+def _refused(capsys, argv, field: str, *needles) -> str:
+    """``argv`` ends with exit code 2 and one line naming ``field`` (``<stage>.<config key>``)."""
+    assert sweep_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"lift3dvla sweep: {field}: ") and "\n" not in err, err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+def test_preflight_refuses_a_setting_only_its_object_checks(small_store_dir, tmp_path, capsys, monkeypatch):
+    # execute_steps=5 parses (an int) but the policy refuses it beside horizon=1 when it is built: the
+    # trial would fail after its pretraining. The pre-flight builds finetune with a stand-in encoder.
+    monkeypatch.chdir(tmp_path)
+    path = tiny_sweep(tmp_path, small_store_dir, stages=["pretrain", "finetune"])
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    bad = ["--set", "finetune.model.init_args.execute_steps=5", "--storage", url]
+    for dry in (["--dry-run"], []):
+        _refused(capsys, [str(path), *bad, *dry], "finetune.model.init_args.execute_steps",
+                 "execute_steps must be in [1, horizon=1], got 5", "point 0.5, seed 0")
+    assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "runs").exists()  # no study, no trial, no log
+    # A value of the first point is built too; one only a later point has is left to its trial (below).
+    first = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [1.0, 0.5]}}
+    _refused(capsys, [str(tiny_sweep(tmp_path, small_store_dir, "first", space=first)), "--dry-run"],
+             "pretrain.model.init_args.mask_ratio", "mask_ratio must be in (0, 1)", "point 1.0")
+    # The model against the data (the policy's setup) and against a nested class's arguments.
+    _refused(capsys, [str(path), "--dry-run", "--set", "finetune.model.init_args.horizon=2", "--set",
+                      "finetune.model.init_args.execute_steps=2"], "finetune.model.init_args.horizon",
+             "data horizon=1 is shorter than the policy horizon=2")
+    _refused(capsys, [str(path), "--dry-run", "--set", "pretrain.model.init_args.encoder.init_args.num_groups=0"],
+             "pretrain.model.init_args.encoder.init_args.num_groups", "must be >= 1")
+    # What the runner reads after a stage: pretrain's encoder.pt, finetune's last.ckpt for evaluate.
+    _refused(capsys, [str(path), "--dry-run", "--set", "pretrain.trainer.callbacks=[]"], "pretrain.trainer.callbacks",
+             "EncoderExport")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_preflight_refuses_missing_data(small_store_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tiny_sweep(tmp_path, small_store_dir, stages=["pretrain", "finetune"])
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    nowhere = tmp_path / "nowhere"
+    for dry in (["--dry-run"], []):  # finetune's data: the trial would find it missing after its pretraining
+        _refused(capsys, [str(path), "--storage", url, "--set", f"finetune.data.init_args.data_dir={nowhere}", *dry],
+                 "finetune.data.init_args.data_dir", f"{nowhere}/reach.zarr is not a zarr store")
+    _refused(capsys, [str(path), "--dry-run", "--set", "pretrain.data.init_args.tasks=drawer-open"],
+             "pretrain.data.init_args.data_dir", "drawer-open.zarr is not a zarr store")  # a task the data lacks
+    _refused(capsys, [str(path), "--dry-run", "--set", "pretrain.data.init_args.num_points=128"],
+             "pretrain.data.init_args.num_points", "holds clouds of 64 points")
+    assert not (tmp_path / "optuna.db").exists() and not (tmp_path / "runs").exists()
+
+
+def test_preflight_passes_a_good_sweep_and_writes_nothing(small_store_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tiny_sweep(tmp_path, small_store_dir, stages=["pretrain", "finetune", "evaluate"])
+    assert sweep_main([str(path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "pre-flight: pretrain+finetune of point 0.5 built" in out and "2 trials" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.yaml", "tiny_finetune.yaml", "tiny_pretrain.yaml"]
+
+
+@pytest.mark.parametrize("path", SWEEP_FILES, ids=lambda p: p.stem)
+def test_every_sweep_file_preflights_or_names_its_missing_input(path, capsys, monkeypatch):
+    """With the preset's data and files in place the pre-flight passes; without them (a fresh tree) it
+    names the field of the first missing one, a path that indeed does not exist."""
+    monkeypatch.chdir(ROOT)
+    code = sweep_main([str(path), "--dry-run"])
+    err = capsys.readouterr().err.strip()
+    if code == 0:
+        return
+    assert code == 2 and "\n" not in err, err
+    fields = ("data.init_args.data_dir", "model.init_args.encoder_path", "pretrained_path")
+    assert re.match(rf"lift3dvla sweep: (pretrain|finetune)\.\S*({'|'.join(map(re.escape, fields))}): ", err), err
+    missing = re.search(r"(\S+\.(?:zarr|pt|bin))\b", err).group(1)
+    assert not (ROOT / missing).exists(), err
 
 
 # --- the runner ----------------------------------------------------------------------------------
@@ -258,13 +347,66 @@ def test_points_run_now_and_a_later_run_fills_in_the_rest(small_store_dir, tmp_p
 
 
 def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path):
-    # mask_ratio 1.0 parses (a float) but GC-MAE refuses it when the trial builds the model.
-    space = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [1.0, 0.5]}}
-    finish(sweep_cli(str(tiny_sweep(tmp_path, small_store_dir, "failing", space=space)), cwd=tmp_path))
-    failed, done = trials_of("failing-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
+    # mask_ratio 1.0 parses (a float) but GC-MAE refuses it when the trial builds the model; the
+    # pre-flight builds only the first point (0.5), so the second point's trial is the one that fails.
+    space = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 1.0, 0.75]}}
+    out = finish(sweep_cli(str(tiny_sweep(tmp_path, small_store_dir, "failing", space=space)), cwd=tmp_path), code=1)
+    done, failed, after = trials_of("failing-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
     assert failed.state == TrialState.FAIL and "mask_ratio must be in (0, 1)" in failed.user_attrs["error"]
     assert "pretrain exited with status 2" in failed.user_attrs["error"]  # 2: a setting refused (lift3dvla fit)
-    assert done.state == TrialState.COMPLETE and done.params["mask_ratio"] == 0.5
+    assert done.state == after.state == TrialState.COMPLETE and after.params["mask_ratio"] == 0.75  # the sweep went on
+    assert "this run: 2 completed, 0 pruned, 1 failed" in out
+    (line,) = [line for line in out.splitlines() if line.startswith(f"  trial {failed.number} failed: ")]
+    assert "pretrain exited with status 2" in line and "mask_ratio must be in (0, 1)" in line, out[-3000:]
+
+
+def test_a_sweep_whose_trials_all_fail_exits_1_and_names_them(small_store_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+    def fail(sweep, point, seed, *, trial, **_):
+        raise RuntimeError(f"trial {trial} broke at mask_ratio {point.params['mask_ratio']}\nsecond line of the error")
+
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages", fail)
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert sweep_main([str(tiny_sweep(tmp_path, small_store_dir, "broken")), "--storage", url]) == 1
+    out = capsys.readouterr().out
+    summary = out[out.index("this run: "):].splitlines()
+    assert summary == ["this run: 0 completed, 0 pruned, 2 failed", "  trial 0 failed: trial 0 broke at mask_ratio 0.5",
+                       "  trial 1 failed: trial 1 broke at mask_ratio 0.75"], out
+    trials = trials_of("broken-cpu", url)
+    assert [t.state for t in trials] == [TrialState.FAIL] * 2
+    assert trials[1].user_attrs["error"] == "trial 1 broke at mask_ratio 0.75\nsecond line of the error"
+    # A rerun retries each failed cell once; when they pass, the exit code is 0 again.
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages", _passes)
+    assert sweep_main([str(tiny_sweep(tmp_path, small_store_dir, "broken")), "--storage", url]) == 0
+    assert "this run: 2 completed, 0 pruned, 0 failed" in capsys.readouterr().out
+
+
+def _passes(sweep, point, seed, *, metrics, **_):
+    metrics["pretrain"] = {"val/loss": point.params["mask_ratio"]}
+
+
+def test_a_trial_failed_as_stale_says_so(small_store_dir, tmp_path, capsys, monkeypatch):
+    """A trial left RUNNING by a killed sweep (its heartbeat stopped) is failed by the next run with an
+    ``error`` attribute; its cell runs again, and the earlier run's failure does not fail this run."""
+    from lift3dvla.sweeps.runner import cell_key
+
+    monkeypatch.chdir(tmp_path)
+    path = tiny_sweep(tmp_path, small_store_dir, "stale")
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    storage = open_storage(url, heartbeat=1)
+    killed = open_study(load_sweep(path), storage).ask()
+    storage.record_heartbeat(killed._trial_id)
+    for key, value in {"cell": cell_key({"mask_ratio": 0.5, "seed": 0}), "point": "0.5", "run": "killed"}.items():
+        killed.set_user_attr(key, value)
+    time.sleep(3.5)  # three missed beats of 1 s
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages", _passes)
+    assert sweep_main([str(path), "--storage", url, "--heartbeat", "1"]) == 0
+    out = capsys.readouterr().out
+    stale, *rest = trials_of("stale-cpu", url)
+    assert stale.state == TrialState.FAIL and stale.user_attrs["error"].startswith("stale: no heartbeat for 3 s"), stale.user_attrs
+    assert [t.state for t in rest] == [TrialState.COMPLETE] * 2 and rest[0].user_attrs["cell"] == stale.user_attrs["cell"]
+    assert "trial 0 was left running by a sweep that stopped" in out and "this run: 2 completed, 0 pruned, 0 failed" in out
 
 
 def test_a_pruned_trial_is_recorded_as_pruned(small_store_dir, tmp_path):

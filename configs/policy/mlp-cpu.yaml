@@ -1,5 +1,7 @@
-# Lift3D-VLA-dagger on CPU: the stage-1 encoder (frozen, LoRA r = 2) + a BatchNorm MLP head, one task,
-# with rollout evaluation in MetaWorld during training.
+# Lift3D-VLA-dagger on CPU: the stage-1 encoder (LoRA r = 2, every parameter trained, the point tokens'
+# mean and max pooled) + a BatchNorm MLP head, one task, Adam 1e-3 decayed to 0 (cosine) over 10 epochs,
+# with rollout evaluation in MetaWorld during training. configs/policy/mlp-paper.yaml keeps the paper's
+# settings (frozen encoder with LoRA, CLS token, constant lr, 100 epochs).
 #   lift3dvla fit -c configs/policy/mlp-cpu.yaml \
 #     --model.init_args.encoder_path runs/gcmae-cpu/version_0/checkpoints/encoder.pt \
 #     --data.init_args.data_dir runs/quickstart/data --data.init_args.tasks button-press
@@ -41,12 +43,14 @@ model:
     encoder_path: null   # stage-1 encoder.pt or GC-MAE checkpoint; null: see `encoder`
     observation: points
     lora_rank: 2
-    encoder_trainable: lora
+    encoder_trainable: all   # with mean_max: PointNet's validation loss (docs/results.md, "Stage 2")
+    pooling: mean_max        # the mean and max of the point tokens, which GC-MAE trains (the CLS token: `encoder`)
     horizon: 1
     execute_steps: 1
     hidden_dim: 256
     num_layers: 3
     lr: 1.0e-3
+    lr_schedule: cosine      # to 0 over the fit: at a constant 1e-3 the last epoch scores a random draw (docs/results.md)
 data:
   class_path: lift3dvla.data.ActionChunkDataModule
   init_args:

@@ -11,8 +11,10 @@ import importlib
 import os
 import sys
 
+from lift3dvla.errors import first_line
+
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
-# subcommand -> "module" with ``main(argv: list[str]) -> int`` (or "module:function"); None: not built yet.
+# subcommand -> "module" with ``main(argv: list[str]) -> int`` (or "module:function").
 OWN_COMMANDS = {
     "collect": "lift3dvla.cli.collect",
     "eval": "lift3dvla.cli.eval",
@@ -39,37 +41,42 @@ def debug_enabled() -> bool:
     return os.environ.get("LIFT3DVLA_DEBUG", "") not in ("", "0")
 
 
+def setting_errors() -> tuple[type[Exception], ...]:
+    """The errors of our checks of settings, data and files: one line and exit code 2, not a traceback."""
+    from lift3dvla.data.store import StoreError
+
+    return (ValueError, FileNotFoundError, StoreError)
+
+
+def innermost_error(error: BaseException) -> BaseException:
+    """The error an ``__init__`` raised, out of jsonargparse's wrapping of it."""
+    ours = setting_errors()
+    while isinstance(error.__cause__, ours):
+        error = error.__cause__
+    return error
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    if command in LIGHTNING_COMMANDS:
-        from lift3dvla.cli.lightning import run_lightning_cli
-        from lift3dvla.data.store import StoreError
-
-        ours = (ValueError, FileNotFoundError, StoreError)  # our checks of settings, data and files
-        try:
-            run_lightning_cli([command, *rest])
-        except ours as error:
-            if debug_enabled():
-                raise
-            while isinstance(error.__cause__, ours):  # jsonargparse wraps the error an __init__ raised
-                error = error.__cause__
-            first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-            print(f"lift3dvla {command}: {first} (LIFT3DVLA_DEBUG=1 shows the traceback)", file=sys.stderr)
-            return 2
-        return 0
-    if command not in OWN_COMMANDS:
+    if command not in (*LIGHTNING_COMMANDS, *OWN_COMMANDS):
         allowed = ", ".join([*LIGHTNING_COMMANDS, *OWN_COMMANDS])
         print(f"lift3dvla: unknown command {command!r}; allowed: {allowed}\n\n{USAGE}", file=sys.stderr)
         return 2
-    module = OWN_COMMANDS[command]
-    if module is None:
-        print(f"lift3dvla: command {command!r} is not available in this version yet", file=sys.stderr)
+    try:
+        if command in LIGHTNING_COMMANDS:
+            from lift3dvla.cli.lightning import run_lightning_cli
+
+            run_lightning_cli([command, *rest])
+            return 0
+        module, _, function = OWN_COMMANDS[command].partition(":")
+        return int(getattr(importlib.import_module(module), function or "main")(rest) or 0)
+    except setting_errors() as error:  # what a command's own checks did not turn into a message
+        if debug_enabled():
+            raise
+        print(f"lift3dvla {command}: {first_line(innermost_error(error))} (LIFT3DVLA_DEBUG=1 shows the traceback)",
+              file=sys.stderr)
         return 2
-    module, _, function = module.partition(":")
-    return int(getattr(importlib.import_module(module), function or "main")(rest) or 0)
-
-

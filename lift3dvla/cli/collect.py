@@ -14,6 +14,7 @@ import logging
 import sys
 from dataclasses import fields
 
+from lift3dvla.cli.args import OneLineArgumentParser
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX
 from lift3dvla.envs.tasks import resolve_tasks
 
@@ -36,7 +37,7 @@ def _tasks(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lift3dvla collect", description="Record MetaWorld scripted demonstrations with point clouds.")
+    parser = OneLineArgumentParser(prog="lift3dvla collect", description="Record MetaWorld scripted demonstrations with point clouds.")
     parser.add_argument("--tasks", type=_tasks, required=True, help="comma list of MetaWorld v3 tasks, 'paper13' or 'all'")
     parser.add_argument("--episodes", type=int, required=True, help="kept episodes per task (>= 1)")
     parser.add_argument("--out", required=True, help="output directory: one <task>.zarr store per task")
@@ -52,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-steps", type=int, default=200, help="episode length limit (default 200)")
     parser.add_argument("--success-hold", type=int, default=5, help="steps success must hold to keep an episode (default 5)")
     parser.add_argument("--attempts-per-episode", type=float, default=5.0, help="retry limit: attempts per requested episode (default 5)")
-    parser.add_argument("--repair", action="store_true", help="drop damaged episodes of corrupt stores, then collect them again")
+    parser.add_argument("--repair", action="store_true", help="record the damaged episodes of corrupt stores again from their seeds, keeping the intact ones")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (summary only)")
     return parser
 
@@ -124,6 +125,9 @@ def main(argv: list[str]) -> int:
     for r in reports:
         run = f"{r.frames} frames in {r.seconds:.0f} s ({r.frames / r.seconds:.0f} frames/s)" if r.frames else "nothing new to record"
         print(f"  {r.task:<28} {r.kept}/{r.requested} episodes, {r.rejected} rejected of {r.attempts} attempts, {run}")
+        if not r.short_by:  # a short task's notes go to stderr below
+            for note in r.notes:
+                print(f"  {'':<28} {note}")
     short = [r for r in reports if r.short_by]
     for r in short:
         print(f"  SHORT: {r.task} has {r.kept} of {r.requested} episodes ({r.short_by} missing); {'; '.join(r.notes)}", file=sys.stderr)

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from lift3dvla.cli.args import OneLineArgumentParser
+
 
 def _seeds(text: str) -> list[int]:
     try:
@@ -29,7 +31,7 @@ def _seeds(text: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lift3dvla eval", description="Evaluate a policy checkpoint in MetaWorld.")
+    parser = OneLineArgumentParser(prog="lift3dvla eval", description="Evaluate a policy checkpoint in MetaWorld.")
     parser.add_argument("--ckpt", required=True, help="policy checkpoint (.ckpt) written by lift3dvla fit")
     parser.add_argument("--tasks", default=None, help="comma list of tasks or 'paper13' (default: the policy's training tasks)")
     parser.add_argument("--episodes", type=int, default=25, help="rollouts per task and seed (default 25)")

@@ -17,7 +17,11 @@ def condensed_parse_error(message: str) -> str:
         return lines[0] if lines else message
     i = keys[-1]
     field = lines[i].removeprefix('Parser key "').split('"', 1)[0]
-    detail = lines[i + 1] if i + 1 < len(lines) else lines[i]
+    # below the innermost key, a class's own complaint ("Option 'x' is not accepted") says more than
+    # "Does not validate against any of the Union subtypes"
+    problems = [j for j, line in enumerate(lines) if j > i and line.startswith("- Problem with given class_path")]
+    j = problems[0] + 1 if problems and problems[0] + 1 < len(lines) else i + 1
+    detail = lines[j] if j < len(lines) else lines[i]
     return f"{field}: {detail}"
 
 
@@ -36,12 +40,29 @@ class OneLineErrorParser(LightningArgumentParser):
         self.exit(2)
 
 
-def run_lightning_cli(args: list[str]) -> LightningCLI:
+class CheckedLightningCLI(LightningCLI):
+    """LightningCLI that reads a ``--ckpt_path`` file safely first, so a damaged or crafted checkpoint is
+    one line naming it (``read_weights_file``), not an unpickling traceback."""
+
+    def _parse_ckpt_path(self) -> None:
+        # LightningCLI's own hook: it torch.loads the file at start-up (for its hyperparameters).
+        from lift3dvla.models.files import read_weights_file
+
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and ckpt_path not in ("last", "best", "hpc") and not str(ckpt_path).startswith("registry"):
+            read_weights_file(ckpt_path, "checkpoint --ckpt_path")
+        super()._parse_ckpt_path()
+
+
+def run_lightning_cli(args: list[str], cli_class: type[LightningCLI] | None = None, **kwargs) -> LightningCLI:
+    """``lift3dvla fit ...``; the sweep's pre-flight builds a trial's stage through here too (a
+    ``cli_class`` of its own, ``run=False`` among ``kwargs``)."""
     # Rendering (rollout callbacks, data collection) must be configured before MuJoCo loads.
     from lift3dvla.envs.rendering import configure_rendering
 
     configure_rendering()
-    return LightningCLI(
+    return (cli_class or CheckedLightningCLI)(
         LightningModule,
         LightningDataModule,
         subclass_mode_model=True,
@@ -50,4 +71,5 @@ def run_lightning_cli(args: list[str]) -> LightningCLI:
         # From the console script the arguments are sys.argv's; LightningCLI warns when given both.
         args=None if args == sys.argv[1:] else args,
         save_config_kwargs={"overwrite": True},
+        **kwargs,
     )

@@ -16,11 +16,12 @@ import json
 import sys
 from pathlib import Path
 
+from lift3dvla.cli.args import OneLineArgumentParser
 from lift3dvla.evaluation.probe import PROBE_TARGETS
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lift3dvla probe", description="Linear probe of a frozen point encoder's features.")
+    parser = OneLineArgumentParser(prog="lift3dvla probe", description="Linear probe of a frozen point encoder's features.")
     parser.add_argument("--encoder", required=True, help="encoder.pt export, GC-MAE or policy checkpoint, or 'fresh'")
     parser.add_argument("--data-dir", required=True, help="directory of demonstration stores (lift3dvla collect)")
     parser.add_argument("--tasks", required=True, help="comma list of tasks in --data-dir, or 'paper13'")

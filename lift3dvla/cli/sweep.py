@@ -6,6 +6,9 @@
 
 The default storage is the SQLite file ``runs/sweeps/optuna.db``; with ``postgresql://...`` workers on
 many machines share one study. Each trial logs to ``runs/sweeps/<study>/trial_<n>/``.
+
+Exit codes: 0 every trial of this run completed or was pruned; 1 some trial of this run failed (the
+summary at the end names each); 2 the sweep was refused before any trial (one line naming the field).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import logging
 import sys
 from pathlib import Path
 
+from lift3dvla.cli.args import OneLineArgumentParser
 from lift3dvla.sweeps import SweepError, load_sweep
 from lift3dvla.sweeps.spec import parse_set
 
@@ -22,7 +26,7 @@ log = logging.getLogger("lift3dvla.sweeps")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lift3dvla sweep", description="Run an Optuna sweep file.")
+    parser = OneLineArgumentParser(prog="lift3dvla sweep", description="Run an Optuna sweep file.")
     parser.add_argument("sweep", help="sweep file, e.g. sweeps/mask_ratio.yaml")
     parser.add_argument("--storage", default=None, help="Optuna storage URL (default: sqlite:///<runs-dir>/optuna.db)")
     parser.add_argument("--runs-dir", default="runs/sweeps", help="trial logs go to <runs-dir>/<study>/trial_<n> (default runs/sweeps)")
@@ -37,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "or evaluate.episodes=5: a smaller budget; it changes the study's definition, so give a new --study")
     parser.add_argument("--points", default=None, help="comma-separated grid point labels to run now (default: all)")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds of the file's to run now (default: all)")
-    parser.add_argument("--dry-run", action="store_true", help="check everything and print the trials, run nothing")
+    parser.add_argument("--dry-run", action="store_true", help="check everything (the pre-flight builds each stage once) and print the trials, run nothing")
     return parser
 
 
@@ -95,17 +99,20 @@ def main(argv: list[str]) -> int:
                 raise SweepError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
         sweep = load_sweep(args.sweep, args.preset, args.study, extra_overrides=parse_set(args.set),
                            only_points=args.points.split(",") if args.points is not None else None, only_seeds=seeds)
-        from lift3dvla.sweeps.storage import build_pruner
+        from lift3dvla.sweeps.preflight import preflight
+        from lift3dvla.sweeps.storage import build_pruner, default_storage, normalize_url
         from lift3dvla.sweeps.validate import validate
 
         build_pruner(sweep.pruner)
         points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
         validate(sweep, points)
+        normalize_url(args.storage or default_storage(Path(args.runs_dir)))  # a URL we cannot open, before the pre-flight's work
+        preflight(sweep, points)  # builds one cell per stage list: a refused setting fails here, not in every trial
         if args.dry_run:
             dry_run(sweep, points, args.runs_dir)
             return 0
         from lift3dvla.sweeps.runner import Run, run_sweep
-        from lift3dvla.sweeps.storage import default_storage, open_storage, open_study, redact
+        from lift3dvla.sweeps.storage import open_storage, open_study, redact
 
         runs_dir = Path(args.runs_dir)
         url = args.storage or default_storage(runs_dir)
@@ -119,10 +126,15 @@ def main(argv: list[str]) -> int:
              if sweep.sampler["name"] == "grid" else f"{sweep.sampler.get('n_trials', 20)} TPE trials")
     counts = run_sweep(run, args.workers)
     states = [t.state.name for t in study.get_trials(deepcopy=False)]
-    log.info("this run: %s; study: %s", _counts(counts) or "nothing to do",
-             _counts({s: states.count(s) for s in sorted(set(states))}))
     log.info("report: lift3dvla sweep-report %s --storage %s --out results.csv", sweep.study, redact(url))
-    return 0
+    log.info("study: %s", _counts({s: states.count(s) for s in sorted(set(states))}))
+    log.info("this run: %s", ", ".join(f"{counts.get(s, 0)} {word}" for s, word in RUN_STATES) if counts else "nothing to do")
+    for number, error in sorted(run.failed):
+        log.info("  trial %d failed: %s", number, error)
+    return 1 if run.failed else 0  # 1: some trial of this run failed (its error: above, and the trial's `error`)
+
+
+RUN_STATES = (("COMPLETE", "completed"), ("PRUNED", "pruned"), ("FAIL", "failed"))
 
 
 def _counts(counts: dict) -> str:
@@ -145,7 +157,7 @@ def report_main(argv: list[str]) -> int:
     from lift3dvla.sweeps.report import format_table, load_study, summarize, write_csv
     from lift3dvla.sweeps.storage import default_storage
 
-    parser = argparse.ArgumentParser(prog="lift3dvla sweep-report",
+    parser = OneLineArgumentParser(prog="lift3dvla sweep-report",
                                      description="Mean and std across seeds per point, beside the paper's numbers.")
     parser.add_argument("study", help="study name (printed by lift3dvla sweep, e.g. mask_ratio-cpu)")
     parser.add_argument("--storage", default=default_storage(), help="Optuna storage URL (default sqlite:///runs/sweeps/optuna.db)")

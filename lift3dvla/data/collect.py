@@ -6,8 +6,10 @@ episodes and seeds depend only on the config, also across interruptions and reru
 
 Resuming: every attempt updates the store's ``attempts`` attribute (with the commit, for kept
 episodes), so rerunning the same command continues with the next seed and stops at exactly the
-requested count. Each task's store is written by one process only; ``workers`` > 1 runs tasks in
-separate (spawned) processes.
+requested count. Repairing (``repair=True``): the damaged episodes are recorded again from their
+recorded seeds and the intact ones kept (``lift3dvla.data.repair``), so a repaired store holds what an
+uninterrupted collection holds. Each task's store is written by one process only; ``workers`` > 1
+runs tasks in separate (spawned) processes.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo loads)
+from lift3dvla.data.repair import Recording, RepairReport, finish_interrupted_repair, is_leftover, read_attrs, repair_store
 from lift3dvla.data.store import (
     STATUS_COLLECTING,
     STATUS_COMPLETE,
@@ -31,14 +34,13 @@ from lift3dvla.data.store import (
     DemoStore,
     IncompatibleStoreError,
     StoreLayout,
-    is_creation_leftover,
     is_demo_store,
     store_path,
 )
 from lift3dvla.data.workers import BackgroundWriter, run_in_processes
 from lift3dvla.envs.metaworld_env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, MetaWorldPointCloudEnv
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, check_crop_box
-from lift3dvla.envs.scripted import record_demonstration, scripted_policy
+from lift3dvla.envs.scripted import Policy, record_demonstration, scripted_policy
 from lift3dvla.envs.tasks import instruction, resolve_tasks
 
 # (task, kept, rejected, frames recorded in this run, seconds in this run)
@@ -133,7 +135,8 @@ class CollectConfig:
 
 @dataclass
 class TaskReport:
-    """How one task's collection went. kept / attempts count the whole store, frames / seconds this run."""
+    """How one task's collection went. kept / attempts count the whole store, frames / seconds this run;
+    ``repair`` says what a repair kept and recorded again."""
 
     task: str
     requested: int
@@ -143,6 +146,7 @@ class TaskReport:
     seconds: float = 0.0
     path: str = ""
     notes: list[str] = field(default_factory=list)
+    repair: RepairReport | None = None
 
     @property
     def rejected(self) -> int:
@@ -174,7 +178,7 @@ def check_output_dir(config: CollectConfig, repair: bool = False) -> None:
             entry.name
             for entry in out.iterdir()
             if not (entry.name.endswith(".zarr") and is_demo_store(entry))
-            and not is_creation_leftover(entry)
+            and not is_leftover(entry)
         )
         if foreign:
             shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
@@ -187,18 +191,18 @@ def check_output_dir(config: CollectConfig, repair: bool = False) -> None:
         if not path.exists():
             continue
         try:
-            store = DemoStore.open(path, allow_incomplete=True)
+            attrs = DemoStore.open(path, allow_incomplete=True).attrs
         except CorruptStoreError:
             if not repair:
                 raise
-            continue
-        stored = store.attrs.get("collection", {}).get("settings", {})
+            attrs = read_attrs(path)  # all a repair needs; a store whose attributes are lost cannot be repaired
+        stored = attrs.get("collection", {}).get("settings", {})
         changed = {key: (stored.get(key), value) for key, value in config.settings().items() if stored.get(key) != value}
         if changed:
             detail = "; ".join(f"{key}: store has {old!r}, asked for {new!r}" for key, (old, new) in changed.items())
             raise IncompatibleStoreError(
                 f"{path} was collected with other settings ({detail}). Rerun with the store's settings to resume "
-                f"({store.attrs['collection']['command']}), or use another --out"
+                f"({attrs['collection']['command']}), or use another --out"
             )
 
 
@@ -235,11 +239,15 @@ def collect_task(config: CollectConfig, task: str, progress: ProgressFn | None =
     attempt limit is reached."""
     path = store_path(config.out, task)
     env = MetaWorldPointCloudEnv(task, **config.env_kwargs())
+    repaired, start = None, time.perf_counter()
     try:
         # A first reset checks the crop box keeps points and gives the camera pose for the metadata.
         obs, _ = env.reset(seed=config.seed)
-        if path.exists():
-            store = DemoStore.repair(path) if repair else DemoStore.open(path, mode="r+")
+        if path.exists() and repair:
+            record = partial(_record_first_success, env, scripted_policy(task), config.success_hold)
+            store, repaired = repair_store(path, record)
+        elif path.exists():
+            store = DemoStore.open(path, mode="r+")
         else:
             store = DemoStore.create(path, config.layout(), _store_attrs(config, task, obs))
         # Marked unfinished until the loop ends, so an interrupted extension of a complete store is caught.
@@ -255,7 +263,23 @@ def collect_task(config: CollectConfig, task: str, progress: ProgressFn | None =
         report = _collect_episodes(config, task, env, store, progress)
     finally:
         env.close()
+    if repaired is not None:
+        report.repair, report.frames, report.seconds = repaired, report.frames + repaired.frames, time.perf_counter() - start
+        report.notes.append(
+            f"repaired: kept {len(repaired.intact_seeds)} intact episodes, recorded {len(repaired.recorded_seeds)} again "
+            f"(seeds {list(repaired.recorded_seeds)}), {repaired.rejected} failed attempts while repairing"
+        )
     return report
+
+
+def _record_first_success(env: MetaWorldPointCloudEnv, policy: Policy, success_hold: int, first: int, last: int) -> Recording | None:
+    """The first successful demonstration among seeds ``first`` .. ``last``, in order (a repair's
+    ``Recorder``); None when all fail."""
+    for seed in range(first, last + 1):
+        demo = record_demonstration(env, policy, seed=seed, success_hold=success_hold)
+        if demo.success:
+            return Recording(demo.frames, seed, demo.success_step, failed=seed - first)
+    return None
 
 
 def _collect_episodes(config: CollectConfig, task: str, env: MetaWorldPointCloudEnv, store: DemoStore, progress: ProgressFn | None) -> TaskReport:
@@ -287,6 +311,8 @@ def _collect_episodes(config: CollectConfig, task: str, env: MetaWorldPointCloud
 
 def collect(config: CollectConfig, progress: ProgressFn | None = None, repair: bool = False) -> list[TaskReport]:
     """Collect every task of ``config``; checks the output directory first. Returns one report per task."""
+    for task in config.tasks:  # a repair killed while swapping in its (whole) copy: finish it before anything looks
+        finish_interrupted_repair(store_path(config.out, task))
     check_output_dir(config, repair)
     Path(config.out).mkdir(parents=True, exist_ok=True)
     job = partial(collect_task, config, repair=repair)

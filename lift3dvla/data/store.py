@@ -21,6 +21,8 @@ rows, and only then is ``num_episodes`` in the root attributes raised. That attr
 replaced atomically (zarr's local store writes through a temporary file and a rename), so a killed
 writer leaves at worst an uncommitted tail beyond the last committed episode: readers never see it,
 and reopening for writing truncates it.
+
+Damaged committed episodes are recorded again by ``lift3dvla.data.repair``.
 """
 
 from __future__ import annotations
@@ -118,12 +120,6 @@ def creating_path(path: str | os.PathLike) -> Path:
     return path.with_name(f".{path.name}.creating")
 
 
-def is_creation_leftover(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is what a killed ``DemoStore.create`` leaves (a ``creating_path``)."""
-    name = Path(path).name
-    return name.startswith(".") and name.endswith(".zarr.creating")
-
-
 def is_demo_store(path: str | os.PathLike) -> bool:
     """Whether ``path`` looks like one of our stores (a zarr group whose attributes name our format)."""
     try:
@@ -138,7 +134,7 @@ def _complete_chunks(array: zarr.Array) -> zarr.Array:
     return array.with_config({"write_empty_chunks": True})
 
 
-def _stored_chunk_rows(array: zarr.Array, root: Path) -> set[int]:
+def stored_chunk_rows(array: zarr.Array, root: Path) -> set[int]:
     """Indices along T of the chunks present on disk (zarr v2 keys ``i.0.0``); temporary files of an
     interrupted write are not chunks."""
     folder = root / array.path
@@ -149,7 +145,7 @@ def _stored_chunk_rows(array: zarr.Array, root: Path) -> set[int]:
 
 def _intact_frames(array: zarr.Array, root: Path, length: int) -> int:
     """How many leading frames of ``array`` (up to ``length``) have every chunk on disk."""
-    rows, per_chunk = _stored_chunk_rows(array, root), array.chunks[0]
+    rows, per_chunk = stored_chunk_rows(array, root), array.chunks[0]
     for row in range(math.ceil(length / per_chunk)):
         if row not in rows:
             return row * per_chunk
@@ -220,20 +216,14 @@ class DemoStore:
             attrs = group.attrs.asdict()
         except Exception as error:  # an unreadable attribute file or group
             raise CorruptStoreError(f"{path}: cannot read the store's metadata ({error}); delete it and re-collect the task") from error
-        if attrs.get("format") != FORMAT_NAME:
-            raise NotAStoreError(f"{path} is a zarr store but not a lift3dvla demonstration store (no format={FORMAT_NAME!r} attribute)")
-        if attrs.get("format_version") != FORMAT_VERSION:
-            raise IncompatibleStoreError(
-                f"{path} has store format version {attrs.get('format_version')}, this lift3dvla reads version "
-                f"{FORMAT_VERSION}; re-collect it into a new directory with: {_command(attrs)}"
-            )
+        check_format(path, attrs)
         store = cls(path, group, mode)
         if mode == "r+":
             store.truncate_uncommitted()
         elif not allow_incomplete and store.status == STATUS_COLLECTING:
             raise IncompleteStoreError(
                 f"{path} holds {store.num_episodes} of {store.requested_episodes} requested episodes: its collection "
-                f"did not finish. Resume it by rerunning the same command: {_command(attrs)}"
+                f"did not finish. Resume it by rerunning the same command: {collection_command(attrs)}"
             )
         if store.status == STATUS_SHORT:
             log.warning("%s holds %d of %d requested episodes (retry limit reached)", path, store.num_episodes, store.requested_episodes)
@@ -241,15 +231,18 @@ class DemoStore:
 
     def _corrupt(self, problem: str) -> CorruptStoreError:
         return CorruptStoreError(
-            f"{self.path} is corrupt: {problem}. Drop the damaged episodes and collect them again with: "
-            f"{_command(self.attrs)} --repair"
+            f"{self.path} is corrupt: {problem}. Record the damaged episodes again from their seeds (intact ones "
+            f"are kept) with: {collection_command(self.attrs)} --repair"
         )
 
     def _load_index(self) -> None:
         """Read the committed episode table and check every committed frame is present."""
         self.attrs: dict[str, Any] = self._group.attrs.asdict()
-        self.layout = StoreLayout(**self.attrs["layout"])
-        committed = int(self.attrs["num_episodes"])
+        try:
+            self.layout = StoreLayout(**self.attrs["layout"])
+            committed = int(self.attrs["num_episodes"])
+        except (KeyError, TypeError, ValueError) as error:  # root attributes edited or written by something else
+            raise self._corrupt(f"its root attributes lack a valid layout and num_episodes ({error!r})") from error
         try:
             self._arrays = {name: _complete_chunks(self._group[f"data/{name}"]) for name in self.layout.arrays()}
             self._meta = {name: _complete_chunks(self._group[f"meta/{name}"]) for name in META_ARRAYS}
@@ -258,9 +251,12 @@ class DemoStore:
         for name, array in self._meta.items():
             if array.shape[0] < committed or _intact_frames(array, self.path, committed) < committed:
                 raise self._corrupt(f"meta/{name} lacks entries of the {committed} committed episodes")
-        self.episode_ends = self._meta["episode_ends"][:committed].astype(np.int64)
-        self.episode_seeds = self._meta["episode_seed"][:committed].astype(np.int64)
-        self.success_steps = self._meta["success_step"][:committed].astype(np.int64)
+        try:
+            self.episode_ends, self.episode_seeds, self.success_steps = (
+                self._meta[name][:committed].astype(np.int64) for name in META_ARRAYS
+            )
+        except Exception as error:  # a chunk file that does not decode (blosc raises RuntimeError)
+            raise self._corrupt(f"the meta arrays cannot be read ({error})") from error
         if committed and (self.episode_ends[0] < 1 or np.any(np.diff(self.episode_ends) < 1)):
             raise self._corrupt("meta/episode_ends is not strictly increasing")
         frames = self.num_frames
@@ -376,17 +372,6 @@ class DemoStore:
         self._group.attrs.update(attrs)
         self.attrs.update(attrs)
 
-    @classmethod
-    def repair(cls, path: str | os.PathLike) -> DemoStore:
-        """Keep the longest run of leading episodes whose frames and meta rows are all on disk, drop the
-        rest and reopen for appending (so a rerun of the collection fills the gap)."""
-        path = Path(path)
-        group = zarr.open_group(str(path), mode="r+")
-        keep = _intact_episodes(group, path)
-        log.warning("%s: keeping %d of %d committed episodes", path, keep, group.attrs["num_episodes"])
-        group.attrs.update({"num_episodes": keep, "status": STATUS_COLLECTING})
-        return cls.open(path, mode="r+")  # truncates the arrays to the kept episodes
-
     # -- pickling: DataLoader workers reopen the store instead of sharing zarr handles ---------
 
     def __getstate__(self) -> dict[str, Any]:
@@ -397,24 +382,17 @@ class DemoStore:
         self.__init__(state["path"], group, "r")
 
 
-def _intact_episodes(group: zarr.Group, root: Path) -> int:
-    """How many leading committed episodes have all their meta rows and frames on disk."""
-    attrs = group.attrs.asdict()
-    committed = int(attrs["num_episodes"])
-    for name in META_ARRAYS:
-        array = group[f"meta/{name}"]
-        committed = min(committed, array.shape[0], _intact_frames(array, root, committed))
-    lengths = np.diff(group["meta/episode_ends"][:committed].astype(np.int64), prepend=0)
-    if np.any(lengths < 1):  # ends must increase: keep the episodes before the first that does not
-        committed = int(np.argmax(lengths < 1))
-    ends = np.cumsum(lengths[:committed])
-    frames = int(ends[-1]) if committed else 0
-    for name in StoreLayout(**attrs["layout"]).arrays():
-        array = group[f"data/{name}"]
-        frames = min(frames, array.shape[0], _intact_frames(array, root, frames))
-    return int(np.searchsorted(ends, frames, side="right"))
+def check_format(path: Path, attrs: dict[str, Any]) -> None:
+    """NotAStoreError or IncompatibleStoreError unless root attributes ``attrs`` name our format and version."""
+    if attrs.get("format") != FORMAT_NAME:
+        raise NotAStoreError(f"{path} is a zarr store but not a lift3dvla demonstration store (no format={FORMAT_NAME!r} attribute)")
+    if attrs.get("format_version") != FORMAT_VERSION:
+        raise IncompatibleStoreError(
+            f"{path} has store format version {attrs.get('format_version')}, this lift3dvla reads version "
+            f"{FORMAT_VERSION}; re-collect it into a new directory with: {collection_command(attrs)}"
+        )
 
 
-def _command(attrs: dict[str, Any]) -> str:
+def collection_command(attrs: dict[str, Any]) -> str:
     """The collection command recorded in a store's metadata (for error messages)."""
     return attrs.get("collection", {}).get("command", "lift3dvla collect --tasks <task> --episodes <N> --out <dir>")

@@ -9,6 +9,9 @@ import numpy as np
 from lift3dvla.envs.tasks import EVAL_SEED_OFFSET
 
 SEEDS_PER_EVAL_SEED = 10_000
+# MetaWorld's per-step flags of a task's stages, where the task reports them (pick-and-place tasks: both):
+# the first step each was set says how far a failed rollout got.
+PHASES = ("near_object", "grasp_success")
 
 
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:
@@ -24,7 +27,9 @@ def evaluation_seeds(seed: int, episodes: int) -> list[int]:
 
 @dataclass
 class EpisodeResult:
-    """What one rollout did. ``error`` is set (and ``success`` False) when the rollout crashed."""
+    """What one rollout did. ``error`` is set (and ``success`` False) when the rollout crashed.
+    ``phases``: the first step each of MetaWorld's stage flags (``PHASES``) was set, None if never,
+    for the flags the task reports; ``closest_obj_to_target``: the least object-goal distance (m)."""
 
     task: str
     seed: int
@@ -33,6 +38,8 @@ class EpisodeResult:
     episode_return: float
     steps: int
     error: str | None = None
+    phases: dict[str, int | None] = field(default_factory=dict)
+    closest_obj_to_target: float | None = None
     frames: list = field(default_factory=list, repr=False)
 
     def to_json(self) -> dict:
@@ -48,7 +55,7 @@ def run_episode(
     policy.reset()
     obs, _ = env.reset(seed=seed)
     frames = [env.render()] if record else []
-    total, first_success = 0.0, None
+    total, first_success, phases, closest = 0.0, None, {}, None
     for step in range(1, max_steps + 1):
         action = np.clip(policy.act(obs), -1.0, 1.0)
         obs, reward, terminated, truncated, info = env.step(action)
@@ -57,6 +64,12 @@ def run_episode(
             frames.append(env.render())
         if info["success"] and first_success is None:
             first_success = step
+        for phase in PHASES:
+            if phase in info and phases.get(phase) is None:
+                phases[phase] = step if info[phase] else None
+        if "obj_to_target" in info:
+            closest = min(float(info["obj_to_target"]), closest if closest is not None else np.inf)
         if terminated or truncated or (stop_on_success and first_success is not None):
             break
-    return EpisodeResult(task, seed, first_success is not None, first_success, total, step, frames=frames)
+    return EpisodeResult(task, seed, first_success is not None, first_success, total, step, phases=phases,
+                         closest_obj_to_target=closest, frames=frames)

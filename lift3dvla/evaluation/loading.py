@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from lift3dvla.errors import first_line
 from lift3dvla.models import load_encoder
 from lift3dvla.models.files import ENCODER_CLASSES, policy_encoder, read_weights_file
 from lift3dvla.training import LayerwiseVLA, SingleTaskPolicy
@@ -40,6 +41,6 @@ def load_policy(path: str | Path, map_location: str = "cpu"):
     try:
         policy = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, encoder_path=None, encoder=encoder)
     except (RuntimeError, TypeError, KeyError) as error:
-        raise ValueError(f"checkpoint {path} does not rebuild its {cls.__name__}: {str(error).splitlines()[0]}") from None
+        raise ValueError(f"checkpoint {path} does not rebuild its {cls.__name__}: {first_line(error)}") from None
     policy.eval()
     return policy

@@ -18,7 +18,7 @@ from concurrent.futures.process import BrokenProcessPool
 
 from tqdm.auto import tqdm
 
-from lift3dvla.evaluation.episodes import EpisodeResult, evaluation_seeds, run_episode
+from lift3dvla.evaluation.episodes import PHASES, EpisodeResult, evaluation_seeds, run_episode
 
 log = logging.getLogger(__name__)
 
@@ -173,6 +173,9 @@ def summarize(results: list[EpisodeResult], seeds: list[int], episodes: int) -> 
             "wilson_95": list(wilson_interval(successes, count)),
             "episodes": count,
             "failed_rollouts": sum(1 for r in task_results if r.error),
+            # the share of rollouts that reached each stage (near the object, grasped it), where reported
+            "phase_rates": {phase: sum(r.phases[phase] is not None for r in task_results) / count
+                            for phase in PHASES if all(phase in r.phases for r in task_results)},
         }
     overall = statistics.fmean(t["success_rate"] for t in per_task.values()) if per_task else float("nan")
     return {"per_task": per_task, "overall": {"success_rate": overall, "tasks": len(per_task), "episodes": len(results)}}

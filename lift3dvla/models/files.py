@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from lift3dvla.errors import first_line
 from lift3dvla.models.backbone import add_lora, merge_lora
 from lift3dvla.models.encoder import EXPORT_FORMAT, LiftedPointEncoder, Trainable
 from lift3dvla.models.pointnet import PointNetEncoder
@@ -60,11 +61,11 @@ def build_with_weights(cls: type, config: object, state_dict: object, source: st
     try:
         module = cls.from_config(config)
     except (TypeError, ValueError, KeyError) as error:
-        raise ValueError(f"{source}: its config does not build a {cls.__name__}: {str(error).splitlines()[0]}") from None
+        raise ValueError(f"{source}: its config does not build a {cls.__name__}: {first_line(error)}") from None
     try:
         module.load_state_dict(state_dict)
     except RuntimeError as error:
-        raise ValueError(f"{source}: weights do not match their own config: {str(error).splitlines()[0]}") from None
+        raise ValueError(f"{source}: weights do not match their own config: {first_line(error)}") from None
     return module
 
 

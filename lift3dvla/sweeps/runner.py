@@ -3,8 +3,8 @@ cell's stages in subprocesses and record the outcome as an Optuna trial.
 
 A cell is done once it has a COMPLETE or PRUNED trial, and taken while it has a RUNNING one whose
 heartbeat is fresh; a trial left RUNNING by a killed sweep goes stale after three missed beats, is
-failed, and its cell runs again. A cell that failed in this run is not retried in it (the study goes
-on); a rerun of the command retries it once.
+failed (its ``error`` says so), and its cell runs again. A cell that failed in this run is not retried
+in it (the study goes on); a rerun of the command retries it once.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from pathlib import Path
 import optuna
 from optuna.trial import TrialState
 
+from lift3dvla.errors import first_line
 from lift3dvla.sweeps.spec import Param, Point, Sweep
 from lift3dvla.sweeps.stages import StageFailed, run_trial_stages
 from lift3dvla.sweeps.storage import claim_lock
@@ -46,6 +47,7 @@ class Run:
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     started: int = 0
     counts: dict = field(default_factory=dict)
+    failed: list = field(default_factory=list)  # (trial number, first line of its error) of this run's failed trials
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def _take_budget(self) -> bool:
@@ -59,14 +61,16 @@ class Run:
         with self._lock:
             self.started -= 1
 
-    def _count(self, state: str) -> None:
+    def _count(self, number: int, state: TrialState, error: str | None) -> None:
         with self._lock:
-            self.counts[state] = self.counts.get(state, 0) + 1
+            self.counts[state.name] = self.counts.get(state.name, 0) + 1
+            if state == TrialState.FAIL:
+                self.failed.append((number, first_line(error or "(no error recorded)")))
 
     def _claim(self) -> tuple[optuna.Trial, Point, int] | str:
         """A new trial for the next free cell, or "wait" (cells run elsewhere) / "done"."""
         with claim_lock(self.storage, self.sweep.study):
-            optuna.storages.fail_stale_trials(self.study)
+            fail_stale_trials(self.study, self.storage, self.run_id)
             trials = self.study.get_trials(deepcopy=False)
             mine = lambda t: t.user_attrs.get("run") == self.run_id  # noqa: E731
             if self.sweep.sampler["name"] == "tpe":
@@ -150,12 +154,31 @@ class Run:
             self.study.tell(trial, value, state=state)
         except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as error:
             log.warning("%s: could not record the result (%s)", prefix, error)
-        self._count(state.name)
+        self._count(trial.number, state, info.get("error"))
         trial_dir.mkdir(parents=True, exist_ok=True)
         (trial_dir / "trial.json").write_text(json.dumps(
             {"number": trial.number, "state": state.name, "value": value, "params": point.params, "seed": seed, **info}, indent=2))
         outcome = f"{self.sweep.metric} = {value:.4g}" if value is not None else info.get("error", "").splitlines()[0]
         log.info("%s: %s in %.0f s, %s", prefix, state.name, time.time() - start, outcome)
+
+
+def fail_stale_trials(study: optuna.Study, storage: optuna.storages.RDBStorage, run_id: str) -> list[int]:
+    """``optuna.storages.fail_stale_trials``, with an ``error`` user attribute on each trial it fails;
+    the numbers of those trials. Called under the claim lock, so no other worker fails them meanwhile."""
+    silent = storage.grace_period or 2 * storage.heartbeat_interval
+    error = (f"stale: no heartbeat for {silent} s, the sweep process running it was killed or lost; "
+             f"failed by run {run_id}, which runs its cell again")
+    failed = []
+    for trial_id in storage._get_stale_trial_ids(study._study_id):  # what Optuna's own fail_stale_trials reads
+        try:
+            storage.set_trial_user_attr(trial_id, "error", error)  # first: a finished trial takes no attributes
+            if storage.set_trial_state_values(trial_id, state=TrialState.FAIL):
+                failed.append(storage.get_trial_number_from_id(trial_id))
+        except optuna.exceptions.UpdateFinishedTrialError:  # it finished after all
+            continue
+    for number in failed:
+        log.warning("trial %d was left running by a sweep that stopped: failed as stale, its cell runs again", number)
+    return failed
 
 
 def _suggest(trial: optuna.Trial, p: Param) -> object:

@@ -15,6 +15,7 @@ from typing import Iterator
 import optuna
 import sqlalchemy
 
+from lift3dvla.errors import first_line
 from lift3dvla.sweeps.spec import Sweep, SweepError
 
 DEFAULT_RUNS = Path("runs/sweeps")
@@ -38,6 +39,9 @@ def normalize_url(url: str) -> str:
     except sqlalchemy.exc.ArgumentError:
         raise SweepError(f"--storage {url!r} is not a database URL; use sqlite:///path/optuna.db or "
                          "postgresql://user:password@host:5432/dbname") from None
+    if parsed.get_backend_name() not in ("sqlite", "postgresql"):
+        raise SweepError(f"--storage {parsed.render_as_string(hide_password=True)!r}: {parsed.get_backend_name()!r} "
+                         "is not a storage we support; use sqlite:///path/optuna.db or postgresql://user:password@host:5432/dbname")
     if parsed.drivername == "postgresql":
         parsed = parsed.set(drivername="postgresql+psycopg")
     return parsed.render_as_string(hide_password=False)
@@ -74,7 +78,7 @@ def open_storage(url: str, heartbeat: int = 30, create: bool = True) -> optuna.s
         except ImportError as error:
             failure = error
             break
-    reason = str(getattr(failure, "orig", None) or failure).strip().splitlines()[0]
+    reason = first_line(getattr(failure, "orig", None) or failure)
     raise SweepError(f"cannot reach the storage {redact(url)}: {reason}")
 
 

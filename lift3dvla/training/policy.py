@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -14,8 +14,10 @@ from torch import nn
 from lift3dvla.data.normalize import Normalizer
 from lift3dvla.models import LiftedPointEncoder, MLPActionHead, PointNetEncoder, load_lifted_encoder
 from lift3dvla.models.encoder import POOLINGS, Pooling, Trainable, pooled_dim
+from lift3dvla.training.optim import adamw_cosine
 
 Observation = Literal["points", "rgb"]
+LrSchedule = Literal["constant", "cosine"]
 
 
 class PolicyMixin:
@@ -50,6 +52,22 @@ def env_settings(store_attrs: dict) -> dict:
         "crop_min": tuple(store_attrs["crop_box"]["min"]),
         "crop_max": tuple(store_attrs["crop_box"]["max"]),
     }
+
+
+def check_workspace(encoder: nn.Module, settings: dict) -> None:
+    """A lifted encoder normalises world points by its workspace box (its lifting and GC-MAE features are
+    in those units): refuse stores whose crop box is another, before any training step."""
+    config = getattr(encoder, "config", {})
+    if "workspace_min" not in config:  # PointNet: no workspace
+        return
+    encoder_box = (tuple(config["workspace_min"]), tuple(config["workspace_max"]))
+    store_box = (tuple(settings["crop_min"]), tuple(settings["crop_max"]))
+    if not np.allclose(encoder_box, store_box, atol=1e-6):
+        raise ValueError(
+            f"encoder workspace_min={list(encoder_box[0])}, workspace_max={list(encoder_box[1])} differ from the stores' "
+            f"crop box crop_min={list(store_box[0])}, crop_max={list(store_box[1])}: use an encoder pretrained on "
+            "stores collected with this crop box (or give a fresh encoder this workspace)"
+        )
 
 
 def observation_batch(observation: dict, device: torch.device | str = "cpu") -> dict:
@@ -125,6 +143,7 @@ class DemonstrationPolicy(PolicyMixin, LightningModule):
                     "the task stores were collected with different observation settings (camera, image size, points, "
                     f"crop box): {dict(zip(datamodule.tasks, settings))}; collect them alike to train one policy"
                 )
+            check_workspace(self.encoder, settings[0])
             self.hparams.update(env=settings[0], trained_tasks=list(datamodule.tasks))
 
     def env_kwargs(self) -> dict:
@@ -170,7 +189,11 @@ class SingleTaskPolicy(DemonstrationPolicy):
         state_dim, action_dim: taken from the data module at setup when None (4 and 4 in MetaWorld;
             7 or 14 work alike).
         horizon, execute_steps: actions predicted per plan, and executed before planning again.
-        lr: Adam, constant (paper: 1e-3). hidden_dim, num_layers: the MLP head (paper: 3 x 256).
+        lr: Adam's learning rate (paper: 1e-3). lr_schedule: "constant" (the paper's, for 100 epochs with
+            the best of 20 rollout evaluations kept) or "cosine" (decayed to 0 over the fit, stepped every
+            batch: the last epoch's weights stop moving, so a fit scored from its last checkpoint is not
+            scored at a random point of its last-iterate noise; docs/results.md, "Stage-2 budget").
+        hidden_dim, num_layers: the MLP head (paper: 3 x 256).
         trained_tasks, env: the training tasks and the observation settings of their stores (camera, image
             size, point count, crop box); recorded at fit time so rollouts reproduce them.
     """
@@ -190,6 +213,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
         hidden_dim: int = 256,
         num_layers: int = 3,
         lr: float = 1e-3,
+        lr_schedule: LrSchedule = "constant",
         trained_tasks: list[str] | None = None,
         env: dict | None = None,
     ) -> None:
@@ -198,6 +222,8 @@ class SingleTaskPolicy(DemonstrationPolicy):
             raise ValueError(f"observation must be 'points' or 'rgb', got {observation!r}")
         if pooling not in POOLINGS:
             raise ValueError(f"pooling must be one of {', '.join(POOLINGS)}, got {pooling!r}")
+        if lr_schedule not in get_args(LrSchedule):
+            raise ValueError(f"lr_schedule must be one of {', '.join(get_args(LrSchedule))}, got {lr_schedule!r}")
         _check_execute_steps(execute_steps, horizon)
         # The encoder is rebuilt from the config stored with each checkpoint (load_policy), not from hparams.
         self.save_hyperparameters(ignore=["encoder"])
@@ -240,5 +266,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
         mask = batch["action_mask"][:, :horizon].unsqueeze(-1).to(pred)
         return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1)
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
+    def configure_optimizers(self) -> torch.optim.Optimizer | dict:
+        if self.hparams.lr_schedule == "cosine":  # AdamW without weight decay is Adam
+            return adamw_cosine(self, self.hparams.lr, weight_decay=0.0, betas=(0.9, 0.999), warmup_fraction=0.0)
         return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)

@@ -27,8 +27,8 @@ def cell(successes: int | None, episodes: int | None) -> str:
     return f"{pct(successes / episodes)} [{pct(low)}, {pct(high)}]"
 
 
-# row -> column title; a column is shown when any of its files exists. Other rows (the stage-2 settings of
-# scripts/results_stage2.sh) are shown by name with --rows.
+# row -> column title; a column is shown when any of its files exists, or when --rows names it. Other rows
+# (the stage-2 settings of scripts/results_stage2.sh) are shown by name with --rows.
 SINGLE_TASK_ROWS = {
     "lift3d": "Lift3D-VLA-dagger (ours, CPU)",
     "lift3d-scratch": "Lift3D, no pretraining (ours, CPU)",
@@ -51,6 +51,7 @@ def task_counts(path: Path, task: str) -> tuple[int, int]:
 
 
 def single_task(folder: Path, tasks: list[str], rows: list[str] | None = None, prefix: str = "") -> str:
+    shown = rows  # rows asked for are shown, measured or not; by default, those with files
     rows = rows or list(SINGLE_TASK_ROWS)
     counts = {}  # (row, task) -> [(successes, episodes) per training seed]
     for row in rows:
@@ -58,7 +59,7 @@ def single_task(folder: Path, tasks: list[str], rows: list[str] | None = None, p
             files = seed_files(folder, f"{prefix}{row}-{task}")
             if files:
                 counts[row, task] = [task_counts(path, task) for path in files.values()]
-    columns = [row for row in rows if any((row, task) in counts for task in tasks)]
+    columns = shown or [row for row in rows if any((row, task) in counts for task in tasks)]
     paper_mean = lambda table: statistics.fmean(table[t] for t in tasks)  # noqa: E731
 
     def pooled(fits: list[tuple[int, int]]) -> str:

@@ -1,10 +1,13 @@
 """Success-rate intervals (the Wilson score interval against a brute-force inversion of its test and hand
-computation) and the results table built from eval files."""
+computation), the results table built from eval files, and the results script's checks."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -68,3 +71,18 @@ def test_results_table_pools_the_fits_of_each_cell(tmp_path):
     assert lines["| reach"] == ["40 [22, 61] (fits: 50, 30)", "0 [0, 28]"]
     assert lines["| shelf-place"] == ["100 [72, 100]", "-"]
     assert lines["| **mean**"] == ["**60 [42, 75]**", "**-**"]  # 18/30
+
+
+@pytest.mark.parametrize("env,phrase", [
+    ({"RESULTS_TASKS": "hand-insert,nosuch"}, "RESULTS_TASKS: unknown task 'nosuch'"),
+    ({"RESULTS_ROWS": "pointnet,lift3d-huge"}, "RESULTS_ROWS: unknown row 'lift3d-huge'"),
+    ({"RESULTS_ROWS": "pointnet+fast"}, "RESULTS_ROWS: unknown modifier '+fast'"),
+    ({"RESULTS_SEEDS": "0,x"}, "'x' is not a non-negative integer"),
+    ({"RESULTS_EVAL_SEEDS": "1,3"}, "RESULTS_EVAL_SEEDS: seed 3 chose stage-2 settings"),
+])
+def test_results_script_refuses_bad_values_before_any_work(env, phrase, tmp_path):
+    """scripts/results_single_task.sh checks its settings before collecting or fitting anything."""
+    run = subprocess.run(["bash", str(ROOT / "scripts" / "results_single_task.sh")], capture_output=True, text=True,
+                         env={**os.environ, "PYTHON": sys.executable, "DATA_DIR": str(tmp_path / "data"), **env}, timeout=120)
+    assert run.returncode == 2 and phrase in run.stderr, run.stderr
+    assert not (tmp_path / "data").exists()  # nothing collected

@@ -17,7 +17,8 @@
 # checkpointed), +aug (training clouds moved by up to 3 cm, scaled by up to 5%, jittered by 2 mm: the
 # DataModule's augment_*). Every other setting is the preset's. RESULTS_SEEDS: training seeds (seed_everything;
 # the demonstrations and their split stay fixed). Runs: runs/policy-mlp-cpu/<prefix><row>-<task>[-s<seed>]
-# (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json. Rerunning skips what is done; fits
+# (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json, their validation curves
+# $RESULTS_OUT/<prefix>val-curves.csv. Rerunning skips what is done; fits
 # resume from last.ckpt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -93,11 +94,13 @@ mkdir -p "$OUT"
 log "collect 20 demonstrations of the 13 paper tasks into $DATA (done: nothing to do)"
 "${CLI[@]}" collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 --no-rgb --workers 2 --no-progress
 
+runs=()
 for task in ${TASKS//,/ }; do
   for seed in ${SEEDS//,/ }; do
     for row in ${ROWS//,/ }; do
       run_name "$row" "$task" "$seed"
       run="runs/policy-mlp-cpu/$name"
+      runs+=("$run")
       if [ ! -f "$run/done" ]; then
         row_args "$row"
         log "fit $name"
@@ -116,4 +119,5 @@ for task in ${TASKS//,/ }; do
   done
 done
 
+"$PYTHON" scripts/results_val_curves.py "${runs[@]}" --out "$OUT/${PREFIX}val-curves.csv"
 "$PYTHON" scripts/results_table.py "$OUT" --tasks "$TASKS" --prefix "$PREFIX" --rows "$ROWS"

@@ -1,18 +1,29 @@
-"""Training throughput: the real fit loop on a real store against the bare model step.
+"""Training throughput: the real fit loop on a real store against the bare model step, in float32 and
+in bf16-mixed.
 
-    python benchmarks/train.py --stage gcmae|vla [--data DIR --tasks reach] [--steps 30] [--batch 32]
+    python benchmarks/train.py --stage gcmae|vla [--data DIR --tasks reach] [--steps 30] [--batch 32] [--threads 1]
 
 ``samples_per_s``: Lightning's fit loop (DataLoader over the zarr store, tokenising, logging to
 TensorBoard) timed after warm-up. ``bare_samples_per_s``: the same model's optimiser step
 (forward, backward, AdamW) on in-memory batches, in the same run (GC-MAE: pre-grouped clouds; VLA:
 dataset items, the frozen encoder's forward included). ``ratio`` is the share of the step the model
 itself takes. Without ``--data`` a small store is collected first (two tasks for ``vla``).
+
+The same in bf16-mixed as ``lift3dvla.training.precision.Bf16WhereSupported`` runs it (CPU autocast,
+attention in fp32): ``bf16_bare_step_ms`` beside ``bare_step_ms`` (medians), measured in alternation
+(an fp32 step, a bf16 step, ...) so that a machine busy with other work slows both alike, and
+``bf16_speedup``, their ratio; ``plain_bf16_bare_step_ms``: Lightning's own ``bf16-mixed`` (attention in
+bf16 too, slower backward on CPU), in the same alternation; ``bf16_samples_per_s`` and
+``bf16_fit_speedup`` for the fit loop (the two fits run one after the other). ``bf16_native``: whether
+this CPU has bf16 instructions (AMX-BF16, AVX512-BF16); without them bf16 is emulated and slower.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -28,6 +39,14 @@ from common import preset_model_args, report  # noqa: E402
 from lift3dvla.data import ActionChunkDataModule, GeometryDataModule  # noqa: E402
 from lift3dvla.models import LiftedPointEncoder  # noqa: E402
 from lift3dvla.training import GCMAE, LayerwiseVLA  # noqa: E402
+from lift3dvla.training.precision import Bf16WhereSupported, cpu_bf16_autocast, cpu_bf16_support  # noqa: E402
+
+# bare-step precisions: what each runs its forward under
+CONTEXTS = {
+    "fp32": contextlib.nullcontext,
+    "bf16": cpu_bf16_autocast,
+    "plain_bf16": lambda: torch.autocast("cpu", dtype=torch.bfloat16, cache_enabled=False),
+}
 
 
 class StepTimer(Callback):
@@ -65,47 +84,67 @@ def build_datamodule(stage: str, data: str, tasks: str, batch: int, workers: int
     return ActionChunkDataModule(data, tasks, batch_size=batch, num_workers=workers, val_episodes=0.25, horizon=4, balance_tasks=True)
 
 
-def fit_samples_per_s(stage: str, datamodule, steps: int, warmup: int, logdir: str) -> float:
+def fit_samples_per_s(stage: str, datamodule, steps: int, warmup: int, logdir: str, bf16: bool) -> float:
     timer = StepTimer(warmup)
     trainer = Trainer(
         accelerator="cpu", devices=1, max_steps=warmup + steps, logger=TensorBoardLogger(logdir, name="bench"),
         log_every_n_steps=10, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-        limit_val_batches=0, callbacks=[timer],
+        limit_val_batches=0, callbacks=[timer], plugins=[Bf16WhereSupported(force=True)] if bf16 else None,
     )
     trainer.fit(build_module(stage, datamodule), datamodule=datamodule)
     return timer.samples / (timer.end - timer.start)
 
 
-def bare_samples_per_s(stage: str, datamodule, steps: int, warmup: int) -> float:
-    module = build_module(stage, datamodule)
-    if stage == "vla":
-        module.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
-        module.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
-    optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
-    loader = iter(datamodule.train_dataloader())
-    batches = []
-    with torch.no_grad():
-        while len(batches) < 4:  # a few distinct batches, grouped once, kept in memory
-            try:
-                batch = next(loader)
-            except StopIteration:
-                loader = iter(datamodule.train_dataloader())
-                continue
-            batches.append(batch if stage == "vla" else (module.model.group(batch["points"], batch["next_points"]), batch["camera_to_world"]))
-    samples, start = 0, None
-    for i in range(warmup + steps):
-        if i == warmup:
-            start = time.perf_counter()
-        batch = batches[i % len(batches)]
-        optimizer.zero_grad(set_to_none=True)
+class BareStep:
+    """One model's optimiser step on a few in-memory batches, its forward under ``CONTEXTS[precision]``."""
+
+    def __init__(self, stage: str, datamodule, precision: str) -> None:
+        self.stage, self.precision, self.calls = stage, precision, 0
+        self.module = module = build_module(stage, datamodule)
         if stage == "vla":
-            loss, size = module.compute_loss(batch), len(batch["state"])
-        else:
-            loss, size = module.model.forward_grouped(*batch).loss, len(batch[1])
+            module.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
+            module.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
+        self.optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+        loader = iter(datamodule.train_dataloader())
+        self.batches = []
+        with torch.no_grad():
+            while len(self.batches) < 4:  # a few distinct batches, grouped once, kept in memory
+                try:
+                    batch = next(loader)
+                except StopIteration:
+                    loader = iter(datamodule.train_dataloader())
+                    continue
+                self.batches.append(batch if stage == "vla" else (module.model.group(batch["point_cloud"], batch["next_point_cloud"]), batch["camera_to_world"]))
+
+    def __call__(self) -> int:
+        """One step; -> its batch size."""
+        batch = self.batches[self.calls % len(self.batches)]
+        self.calls += 1
+        self.optimizer.zero_grad(set_to_none=True)
+        with CONTEXTS[self.precision]():
+            if self.stage == "vla":
+                loss, size = self.module.compute_loss(batch), len(batch["state"])
+            else:
+                loss, size = self.module.model.forward_grouped(*batch).loss, len(batch[1])
         loss.backward()
-        optimizer.step()
-        samples += size if start is not None else 0
-    return samples / (time.perf_counter() - start)
+        self.optimizer.step()
+        return size
+
+
+def bare_step_ms(stage: str, datamodule, steps: int, warmup: int) -> tuple[dict[str, float], int]:
+    """Median step time (ms) per precision of ``CONTEXTS``, the models stepped in turn; the batch size."""
+    models = []
+    for precision in CONTEXTS:
+        torch.manual_seed(0)
+        models.append(BareStep(stage, datamodule, precision))
+    times: dict[str, list[float]] = {precision: [] for precision in CONTEXTS}
+    for i in range(warmup + steps):
+        for step in models if i % 2 else models[::-1]:  # none always goes first
+            start = time.perf_counter()
+            size = step()
+            if i >= warmup:
+                times[step.precision].append((time.perf_counter() - start) * 1000)
+    return {precision: statistics.median(t) for precision, t in times.items()}, size
 
 
 def main() -> None:
@@ -117,7 +156,12 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--workers", type=int, default=1, help="DataLoader workers of the fit loop")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: torch's); 1 where other work holds the cores, whose "
+                             "descheduled threads stall every parallel op (2 threads took 4.5x as long as 1 here)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     tasks = args.tasks or ("reach" if args.stage == "gcmae" else "reach,button-press")
     with tempfile.TemporaryDirectory() as tmp:
@@ -126,11 +170,17 @@ def main() -> None:
             collect_store(data, tasks)
         dm = build_datamodule(args.stage, data, tasks, args.batch, args.workers)
         dm.setup("fit")
-        bare = bare_samples_per_s(args.stage, dm, args.steps, args.warmup)
-        fit = fit_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp)
+        step_ms, size = bare_step_ms(args.stage, dm, args.steps, args.warmup)
+        fit = fit_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=False)
+        bf16_fit = fit_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
+    bare, bf16_bare = size / step_ms["fp32"] * 1000, size / step_ms["bf16"] * 1000
     report({
         "stage": args.stage, "batch": args.batch, "steps": args.steps, "threads": torch.get_num_threads(),
         "samples_per_s": fit, "bare_samples_per_s": bare, "ratio": fit / bare,
+        "bf16_native": cpu_bf16_support().native, "bare_step_ms": step_ms["fp32"], "bf16_bare_step_ms": step_ms["bf16"],
+        "plain_bf16_bare_step_ms": step_ms["plain_bf16"], "bf16_speedup": step_ms["fp32"] / step_ms["bf16"],
+        "bf16_samples_per_s": bf16_fit, "bf16_bare_samples_per_s": bf16_bare, "bf16_ratio": bf16_fit / bf16_bare,
+        "bf16_fit_speedup": bf16_fit / fit,
     })
 
 

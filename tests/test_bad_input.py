@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_import import bad_import_files
 
 from lift3dvla.cli import main
 
@@ -18,6 +19,8 @@ FIT = ["fit", "-c", "configs/policy/mlp-cpu.yaml", "--trainer.max_steps", "1", "
 GCMAE = ["fit", "-c", "configs/gcmae/cpu.yaml", "--trainer.max_steps", "1", "--data.init_args.data_dir", "{store}",
          "--data.init_args.tasks", "reach", "--data.init_args.num_points", "64", "--trainer.logger", "false",
          "--trainer.callbacks", "[]"]
+IMPORT = ["--task", "cube", "--out", "{tmp}/imp", "--camera-convention", "opencv", "--no-progress",
+          "--crop-min", "-1,-1,-1", "--crop-max", "1,1,1"]
 EVAL = ["eval", "--workers", "0", "--no-progress", "--out", "{tmp}/eval.json"]
 PROBE = ["probe", "--encoder", "fresh", "--data-dir", "{store}", "--tasks", "reach"]
 SWEEP = ["sweep", "sweeps/mask_ratio.yaml", "--dry-run", "--storage", "sqlite:///{tmp}/optuna.db"]
@@ -38,6 +41,28 @@ CATALOGUE = [  # (id, argv, exit code, phrase of the last stderr line)
     ("collect-out-is-a-file", [*COLLECT, "--out", "{text}"], 2, "text.ckpt"),
     ("collect-other-settings-than-store", [*COLLECT, "--out", "{store}", "--num-points", "128"], 2, "num_points"),
     ("collect-episodes-not-a-number", [*COLLECT, "--episodes", "many"], 2, "--episodes"),
+    # import (each refused before anything is written: the test checks {tmp}/imp stays absent)
+    ("import-depth-intrinsics-mismatch", ["import", "{intrinsics_of_another_size}", *IMPORT], 2,
+     "data/demo_0/cameras/side/intrinsics: principal point (320, 240) at frame 0 is outside the 16x12"),
+    ("import-extrinsic-not-orthonormal", ["import", "{not_rigid}", *IMPORT], 2, "data/demo_0/cameras/side/extrinsics: frame 0 is not a rigid"),
+    ("import-extrinsic-last-row", ["import", "{last_row}", *IMPORT], 2, "last row [0.0, 0.0, 1.0, 1.0]"),
+    ("import-state-length", ["import", "{short_state}", *IMPORT], 2, "data/demo_0/obs/state: 2 rows, but the episode has 3 frames"),
+    ("import-action-length", ["import", "{long_actions}", *IMPORT], 2, "data/demo_1/actions: 6 rows, but the episode has 3 frames"),
+    ("import-action-size-differs", ["import", "{action_size}", *IMPORT], 2, "data/demo_1/actions: size 7 differs from demo_0's 4"),
+    ("import-crop-keeps-nothing", ["import", "{ok}", *IMPORT, "--crop-min", "5,5,5", "--crop-max", "6,6,6"], 2,
+     "data/demo_0 frame 0: the crop box min=(5.0, 5.0, 5.0), max=(6.0, 6.0, 6.0) (world frame, metres) keeps none"),
+    ("import-empty-crop-box", ["import", "{ok}", *IMPORT, "--crop-min", "1,1,1", "--crop-max", "0,0,0"], 2, "--crop-min"),
+    ("import-integer-depth-without-scale", ["import", "{integer_depth}", *IMPORT], 2, "cameras/side/depth: is uint16: give --depth-scale"),
+    ("import-no-camera-convention", ["import", "{ok}", "--task", "cube", "--out", "{tmp}/imp"], 2, "--camera-convention is required for RGB-D"),
+    ("import-unknown-convention", ["import", "{ok}", *IMPORT, "--camera-convention", "ros"], 2, "--camera-convention: invalid choice"),
+    ("import-unknown-camera", ["import", "{ok}", *IMPORT, "--cameras", "side,wrist"], 2, "--cameras names wrist, not a camera of demo_0; its cameras: side, top"),
+    ("import-two-instructions", ["import", "{instructions}", *IMPORT], 2, "data/demo_1: instruction 'open the drawer' differs"),
+    ("import-bad-task-name", ["import", "{ok}", *IMPORT, "--task", "../up"], 2, "--task must be a store name"),
+    ("import-zero-points", ["import", "{ok}", *IMPORT, "--num-points", "0"], 2, "--num-points must be >= 1"),
+    ("import-negative-depth-scale", ["import", "{ok}", *IMPORT, "--depth-scale", "-1"], 2, "--depth-scale must be a positive number"),
+    ("import-missing-file", ["import", "{tmp}/none.hdf5", *IMPORT], 2, "none.hdf5 does not exist"),
+    ("import-not-hdf5", ["import", "{text}", *IMPORT], 2, "text.ckpt: not an HDF5 file"),
+    ("import-out-is-a-file", ["import", "{ok}", *IMPORT, "--out", "{text}"], 2, "text.ckpt exists and is not a directory"),
     # fit: the single-task policy
     ("fit-unknown-pooling", [*FIT, "--model.init_args.pooling", "sum"], 2, "pooling: Expected a typing.Literal"),
     ("fit-unknown-trainable-set", [*FIT, "--model.init_args.encoder_trainable", "most"], 2, "encoder_trainable: Expected"),
@@ -112,7 +137,8 @@ def files(small_store_dir, reach_policy, tmp_path_factory):
     optuna.create_study(storage=f"sqlite:///{out / 'empty.db'}", study_name="another")
     names = {"encoder": "encoder.pt", "text": "text.ckpt", "empty": "empty.ckpt", "random": "random.ckpt",
              "truncated": "truncated.ckpt", "emptydb": "empty.db"}
-    return {"store": str(small_store_dir), "policy": str(reach_policy), **{key: str(out / name) for key, name in names.items()}}
+    imports = bad_import_files(out)
+    return {"store": str(small_store_dir), "policy": str(reach_policy), **{key: str(out / name) for key, name in names.items()}, **imports}
 
 
 @pytest.mark.parametrize("argv,code,phrase", [row[1:] for row in CATALOGUE], ids=[row[0] for row in CATALOGUE])
@@ -131,9 +157,11 @@ def test_bad_input_gets_one_line_naming_it(argv, code, phrase, files, tmp_path, 
     assert "Traceback" not in captured.err, err[-5:]
     assert len(err) <= 2, err  # one line (and at most one warning before it)
     assert "secretpw" not in captured.err + captured.out
+    if argv[0] == "import":
+        assert not (tmp_path / "imp").exists()  # refused before anything is written
 
 
 def test_the_catalogue_covers_every_command_forty_times():
     commands = [row[1][0] for row in CATALOGUE]
     assert len(CATALOGUE) >= 40 and len({row[0] for row in CATALOGUE}) == len(CATALOGUE)
-    assert {"collect", "fit", "eval", "probe", "sweep", "sweep-report"} <= set(commands)
+    assert {"collect", "import", "fit", "eval", "probe", "sweep", "sweep-report"} <= set(commands)

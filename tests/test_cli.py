@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from lift3dvla.cli import main
-from lift3dvla.cli.lightning import condensed_parse_error
+from lift3dvla.parsing.lightning import condensed_parse_error
 
 FIT = ["fit", "-c", "configs/policy/mlp-cpu.yaml", "--trainer.max_steps", "1"]
 

@@ -106,8 +106,8 @@ def test_geometry_pairs_stay_inside_episodes(small_store, gap):
         item = data[index]
         t = int(data.frames[index])
         assert np.searchsorted(ends, t, side="right") == np.searchsorted(ends, t + gap, side="right")  # same episode
-        np.testing.assert_array_equal(item["points"].numpy(), clouds[t])
-        np.testing.assert_array_equal(item["next_points"].numpy(), clouds[t + gap])
+        np.testing.assert_array_equal(item["point_cloud"].numpy(), clouds[t])
+        np.testing.assert_array_equal(item["next_point_cloud"].numpy(), clouds[t + gap])
         assert item["camera_to_world"].shape == (4, 4) and item["task"] == 0
 
 
@@ -193,7 +193,7 @@ def test_geometry_datamodule_with_workers(small_store_dir, small_store):
     used = np.concatenate([dm.train_dataset.frames, dm.val_dataset.frames])
     assert used.max() < small_store.episode_ends[1]  # max_episodes=2: episodes 0 and 1 only
     batches = list(dm.train_dataloader())
-    assert batches and batches[0]["points"].shape == (8, 64, 3) and batches[0]["next_points"].shape == (8, 64, 3)
+    assert batches and batches[0]["point_cloud"].shape == (8, 64, 3) and batches[0]["next_point_cloud"].shape == (8, 64, 3)
 
 
 def test_multi_task_mixing_and_balance(small_store_dir, tmp_path):

@@ -27,7 +27,7 @@ SETS = {
 def gcmae_views(pl_module: LightningModule, batch: dict) -> dict[str, np.ndarray]:
     """Point sets (in workspace units) of the first sample of ``batch``: name -> (P, 3)."""
     model = pl_module.model
-    frames = model.group(batch["points"][:1], batch["next_points"][:1])
+    frames = model.group(batch["point_cloud"][:1], batch["next_point_cloud"][:1])
     camera = batch.get("camera_to_world")
     out = model.forward_grouped(frames, None if camera is None else camera[:1])
 

@@ -10,7 +10,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer
 class Throughput(Callback):
     """Wall-clock training throughput over the last ``window`` batches (data loading included)."""
 
-    def __init__(self, window: int = 10, batch_key: str = "points") -> None:
+    def __init__(self, window: int = 10, batch_key: str = "point_cloud") -> None:
         self.window, self.batch_key = window, batch_key
         self._start: float | None = None
         self._samples = 0

@@ -1,22 +1,23 @@
 """The ``lift3dvla`` console script.
 
 ``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (configs, ``--print_config``,
-dotted overrides); ``collect``, ``eval``, ``probe``, ``sweep`` and ``sweep-report`` are ours, each a function
+dotted overrides); ``collect``, ``import``, ``eval``, ``probe``, ``sweep`` and ``sweep-report`` are ours, each a function
 ``main(argv)`` (``module:function`` names another one).
 """
 
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 
+from lift3dvla.parsing import debug_enabled, innermost_error, setting_errors
 from lift3dvla.errors import first_line
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 # subcommand -> "module" with ``main(argv: list[str]) -> int`` (or "module:function").
 OWN_COMMANDS = {
     "collect": "lift3dvla.cli.collect",
+    "import": "lift3dvla.cli.importer",
     "eval": "lift3dvla.cli.eval",
     "probe": "lift3dvla.cli.probe",
     "sweep": "lift3dvla.cli.sweep",
@@ -28,32 +29,13 @@ USAGE = f"""usage: lift3dvla <command> [options]
 commands:
   {', '.join(LIGHTNING_COMMANDS):<28} train / evaluate with LightningCLI: lift3dvla fit -c config.yaml
   collect                      record MetaWorld demonstrations with point clouds
+  import                       your own RGB-D episodes or point clouds (HDF5) into a demonstration store
   eval                         roll out a policy checkpoint in MetaWorld, write eval.json
   probe                        linear probe of a frozen encoder's features: R^2 of hand, object and goal positions
   sweep                        run an Optuna sweep file (sweeps/*.yaml): trials of pretrain / finetune / eval
   sweep-report                 a sweep's mean and std per point beside the paper's numbers, as CSV
 
 `lift3dvla <command> --help` shows the command's options."""
-
-
-def debug_enabled() -> bool:
-    """LIFT3DVLA_DEBUG=1: show tracebacks instead of one-line messages."""
-    return os.environ.get("LIFT3DVLA_DEBUG", "") not in ("", "0")
-
-
-def setting_errors() -> tuple[type[Exception], ...]:
-    """The errors of our checks of settings, data and files: one line and exit code 2, not a traceback."""
-    from lift3dvla.data.store import StoreError
-
-    return (ValueError, FileNotFoundError, StoreError)
-
-
-def innermost_error(error: BaseException) -> BaseException:
-    """The error an ``__init__`` raised, out of jsonargparse's wrapping of it."""
-    ours = setting_errors()
-    while isinstance(error.__cause__, ours):
-        error = error.__cause__
-    return error
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         if command in LIGHTNING_COMMANDS:
-            from lift3dvla.cli.lightning import run_lightning_cli
+            from lift3dvla.parsing.lightning import run_lightning_cli
 
             run_lightning_cli([command, *rest])
             return 0

@@ -14,7 +14,7 @@ import logging
 import sys
 from dataclasses import fields
 
-from lift3dvla.cli.args import OneLineArgumentParser
+from lift3dvla.parsing import OneLineArgumentParser
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX
 from lift3dvla.envs.tasks import resolve_tasks
 
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="first demonstration seed; attempt k uses seed+k (default 0)")
     parser.add_argument("--rgb", action=argparse.BooleanOptionalAction, default=True, help="store 224x224 camera images (default on)")
     parser.add_argument("--point-colors", action="store_true", help="store per-point RGB alongside the clouds")
-    parser.add_argument("--camera", default="corner", help="MetaWorld camera name (default corner)")
+    parser.add_argument("--camera", default="corner", help="MetaWorld camera, or a comma list fused into one cloud; the first is the primary (default corner)")
     parser.add_argument("--image-size", type=int, default=224, help="square image size in pixels (default 224)")
     parser.add_argument("--num-points", type=int, default=1024, help="points per cloud after FPS (default 1024)")
     parser.add_argument("--crop-min", type=_xyz, default=DEFAULT_CROP_BOX[0], help="crop box minimum x,y,z in world metres")

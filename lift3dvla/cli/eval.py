@@ -10,44 +10,17 @@ tasks), and the checkpoint, its config and the package versions.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 import time
 from pathlib import Path
 
-from lift3dvla.cli.args import OneLineArgumentParser
-
-
-def _seeds(text: str) -> list[int]:
-    try:
-        seeds = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        seeds = []
-    if not seeds or any(s < 0 for s in seeds):
-        raise argparse.ArgumentTypeError(f"--seeds takes comma-separated integers >= 0, e.g. 0,1,2; got {text!r}")
-    return seeds
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineArgumentParser(prog="lift3dvla eval", description="Evaluate a policy checkpoint in MetaWorld.")
-    parser.add_argument("--ckpt", required=True, help="policy checkpoint (.ckpt) written by lift3dvla fit")
-    parser.add_argument("--tasks", default=None, help="comma list of tasks or 'paper13' (default: the policy's training tasks)")
-    parser.add_argument("--episodes", type=int, default=25, help="rollouts per task and seed (default 25)")
-    parser.add_argument("--seeds", type=_seeds, default=[0], help="evaluation seeds, e.g. 0,1,2 (default 0)")
-    parser.add_argument("--workers", type=int, default=2, help="rollout processes (0: in this process; default 2)")
-    parser.add_argument("--max-steps", type=int, default=200, help="episode length limit (default 200)")
-    parser.add_argument("--out", default="eval.json", help="output JSON file (default eval.json)")
-    parser.add_argument("--video-dir", default=None, help="write the first episode of each task as a GIF here")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--allow-untrained-tasks", action="store_true",
-                        help="roll out tasks the policy was not trained on (refused without it)")
-    return parser
+from lift3dvla.parsing import build_eval_parser
 
 
 def main(argv: list[str]) -> int:
-    parser = build_parser()
+    parser = build_eval_parser()
     args = parser.parse_args(argv)
     fail = parser.error
     if args.episodes < 1:

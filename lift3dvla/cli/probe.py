@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from lift3dvla.cli.args import OneLineArgumentParser
+from lift3dvla.parsing import OneLineArgumentParser
 from lift3dvla.evaluation.probe import PROBE_TARGETS
 
 

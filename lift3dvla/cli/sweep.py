@@ -1,6 +1,6 @@
 """``lift3dvla sweep`` and ``lift3dvla sweep-report``.
 
-    lift3dvla sweep sweeps/mask_ratio.yaml [--storage URL] [--n-trials N] [--workers N] [--preset cpu] [--dry-run]
+    lift3dvla sweep sweeps/mask_ratio.yaml [--storage URL] [--n-trials N] [--workers N] [--preset cpu] [--dry-run [--smoke]]
         [--set STAGE.KEY=VALUE ...] [--points 0.2,0.6] [--seeds 0] [--study NAME]
     lift3dvla sweep-report STUDY [--storage URL] [--out results.csv]
 
@@ -18,7 +18,7 @@ import logging
 import sys
 from pathlib import Path
 
-from lift3dvla.cli.args import OneLineArgumentParser
+from lift3dvla.parsing import OneLineArgumentParser
 from lift3dvla.sweeps import SweepError, load_sweep
 from lift3dvla.sweeps.spec import parse_set
 
@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--points", default=None, help="comma-separated grid point labels to run now (default: all)")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds of the file's to run now (default: all)")
     parser.add_argument("--dry-run", action="store_true", help="check everything (the pre-flight builds each stage once) and print the trials, run nothing")
+    parser.add_argument("--smoke", action="store_true", help="with --dry-run: also run the first cell's stages for real at toy "
+                        "size (configs/smoke/tiny-*.yaml after every override: 2 steps, 1 rollout of 5 steps), pretraining to eval.json")
     return parser
 
 
@@ -89,6 +91,8 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.workers < 1 or (args.n_trials is not None and args.n_trials < 1) or args.heartbeat < 1:
         parser.error("--workers, --n-trials and --heartbeat must be >= 1")
+    if args.smoke and not args.dry_run:
+        parser.error("--smoke goes with --dry-run (it checks the stages at toy size instead of running the sweep)")
     _setup_logging()
     try:
         seeds = None
@@ -99,6 +103,10 @@ def main(argv: list[str]) -> int:
                 raise SweepError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
         sweep = load_sweep(args.sweep, args.preset, args.study, extra_overrides=parse_set(args.set),
                            only_points=args.points.split(",") if args.points is not None else None, only_seeds=seeds)
+        if args.smoke:  # the checks below, the printed commands and the smoke run all see the toy-size stages
+            from lift3dvla.sweeps.smoke import smoke_sweep
+
+            sweep = smoke_sweep(sweep)
         from lift3dvla.sweeps.preflight import preflight
         from lift3dvla.sweeps.storage import build_pruner, default_storage, normalize_url
         from lift3dvla.sweeps.validate import validate
@@ -110,6 +118,11 @@ def main(argv: list[str]) -> int:
         preflight(sweep, points)  # builds one cell per stage list: a refused setting fails here, not in every trial
         if args.dry_run:
             dry_run(sweep, points, args.runs_dir)
+            if args.smoke:
+                from lift3dvla.sweeps.smoke import smoke
+
+                for stage, command in smoke(sweep, points).items():
+                    print(f"  smoke {stage}: ok (lift3dvla {' '.join(command)})")
             return 0
         from lift3dvla.sweeps.runner import Run, run_sweep
         from lift3dvla.sweeps.storage import open_storage, open_study, redact

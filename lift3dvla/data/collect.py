@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo loads)
-from lift3dvla.data.repair import Recording, RepairReport, finish_interrupted_repair, is_leftover, read_attrs, repair_store
+from lift3dvla.data.repair import Recorder, Recording, RepairReport, finish_interrupted_repair, is_leftover, read_attrs, repair_store
 from lift3dvla.data.store import (
     STATUS_COLLECTING,
     STATUS_COMPLETE,
@@ -38,7 +38,7 @@ from lift3dvla.data.store import (
     store_path,
 )
 from lift3dvla.data.workers import BackgroundWriter, run_in_processes
-from lift3dvla.envs.metaworld_env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, MetaWorldPointCloudEnv
+from lift3dvla.envs.metaworld_env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, MetaWorldPointCloudEnv, camera_names
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, check_crop_box
 from lift3dvla.envs.scripted import Policy, record_demonstration, scripted_policy
 from lift3dvla.envs.tasks import instruction, resolve_tasks
@@ -55,6 +55,14 @@ class ConfigError(ValueError):
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field} {message}")
         self.field, self.message = field, message
+
+
+def check_crop_setting(crop_min, crop_max) -> None:
+    """The crop box of a collection or import setting, refused as the ``crop_min`` field."""
+    try:
+        check_crop_box(crop_min, crop_max)
+    except ValueError as error:
+        raise ConfigError("crop_min", f"must be below crop_max on every axis ({error})") from error
 
 
 @dataclass(frozen=True)
@@ -82,15 +90,16 @@ class CollectConfig:
         object.__setattr__(self, "tasks", tuple(resolve_tasks(list(self.tasks))))
         object.__setattr__(self, "crop_min", tuple(map(float, self.crop_min)))
         object.__setattr__(self, "crop_max", tuple(map(float, self.crop_max)))
+        try:
+            object.__setattr__(self, "camera", ",".join(camera_names(self.camera)))
+        except ValueError as error:
+            raise ConfigError("camera", str(error).removeprefix("camera ")) from error
         for name in ("episodes", "workers", "image_size", "num_points", "max_steps", "success_hold", "attempts_per_episode"):
             if getattr(self, name) < 1:
                 raise ConfigError(name, f"must be >= 1, got {getattr(self, name)}")
         if self.seed < 0:
             raise ConfigError("seed", f"must be >= 0, got {self.seed}")
-        try:
-            check_crop_box(self.crop_min, self.crop_max)
-        except ValueError as error:
-            raise ConfigError("crop_min", f"must be below crop_max on every axis ({error})") from error
+        check_crop_setting(self.crop_min, self.crop_max)
 
     @property
     def max_attempts(self) -> int:
@@ -206,16 +215,30 @@ def check_output_dir(config: CollectConfig, repair: bool = False) -> None:
             )
 
 
-def _store_attrs(config: CollectConfig, task: str, obs: dict) -> dict:
+def camera_attrs(name: str, image_size: int, cameras: list[dict]) -> dict:
+    """A store's ``camera`` and ``cameras`` attributes. ``camera`` is the primary camera (the first of
+    ``cameras``): its intrinsics and pose (MuJoCo / OpenGL convention) are what datasets hand the lifted
+    encoder for its camera-aligned front face, in the keys a single-camera store has always had; ``name``
+    is the whole comma list, so rollouts rebuild the same fused observation. ``cameras`` holds every
+    camera's parameters (name, height, width, intrinsics, camera_to_world)."""
+    primary = cameras[0]
+    return {
+        "camera": {
+            "name": name,
+            "image_size": image_size,
+            "intrinsics": primary["intrinsics"],
+            "camera_to_world": primary["camera_to_world"],
+            "primary": primary["name"],
+        },
+        "cameras": cameras,
+    }
+
+
+def _store_attrs(config: CollectConfig, task: str, env: MetaWorldPointCloudEnv) -> dict:
     return {
         "task": task,
         "instruction": instruction(task),
-        "camera": {
-            "name": config.camera,
-            "image_size": config.image_size,
-            "intrinsics": obs["intrinsics"].tolist(),
-            "camera_to_world": obs["camera_to_world"].tolist(),
-        },
+        **camera_attrs(config.camera, config.image_size, env.camera_parameters()),
         "crop_box": {"min": list(config.crop_min), "max": list(config.crop_max), "frame": "world"},
         "num_points": config.num_points,
         "rgb": config.rgb,
@@ -239,37 +262,54 @@ def collect_task(config: CollectConfig, task: str, progress: ProgressFn | None =
     attempt limit is reached."""
     path = store_path(config.out, task)
     env = MetaWorldPointCloudEnv(task, **config.env_kwargs())
-    repaired, start = None, time.perf_counter()
+    start = time.perf_counter()
     try:
-        # A first reset checks the crop box keeps points and gives the camera pose for the metadata.
-        obs, _ = env.reset(seed=config.seed)
-        if path.exists() and repair:
-            record = partial(_record_first_success, env, scripted_policy(task), config.success_hold)
-            store, repaired = repair_store(path, record)
-        elif path.exists():
-            store = DemoStore.open(path, mode="r+")
-        else:
-            store = DemoStore.create(path, config.layout(), _store_attrs(config, task, obs))
-        # Marked unfinished until the loop ends, so an interrupted extension of a complete store is caught.
-        store.update_attrs(
-            status=STATUS_COLLECTING,
-            collection={
-                **store.attrs["collection"],
-                "episodes": config.episodes,
-                "max_attempts": config.max_attempts,
-                "command": config.command(task),
-            },
+        # A first reset checks the crop box keeps points and gives the camera poses for the metadata.
+        env.reset(seed=config.seed)
+        record = partial(_record_first_success, env, scripted_policy(task), config.success_hold) if repair else None
+        store, repaired = open_task_store(
+            path,
+            config.layout(),
+            partial(_store_attrs, config, task, env),
+            {"episodes": config.episodes, "max_attempts": config.max_attempts, "command": config.command(task)},
+            record,
         )
         report = _collect_episodes(config, task, env, store, progress)
     finally:
         env.close()
-    if repaired is not None:
-        report.repair, report.frames, report.seconds = repaired, report.frames + repaired.frames, time.perf_counter() - start
-        report.notes.append(
-            f"repaired: kept {len(repaired.intact_seeds)} intact episodes, recorded {len(repaired.recorded_seeds)} again "
-            f"(seeds {list(repaired.recorded_seeds)}), {repaired.rejected} failed attempts while repairing"
-        )
+    add_repair_note(report, repaired, start)
     return report
+
+
+def open_task_store(
+    path: Path, layout: StoreLayout, attrs: Callable[[], dict], collection: dict, repair_with: Recorder | None = None
+) -> tuple[DemoStore, RepairReport | None]:
+    """Open a task's store to append to it: resume an existing one (``DemoStore.open(mode="r+")`` drops
+    an uncommitted tail), repair a damaged one with ``repair_with`` (``lift3dvla.data.repair``), or
+    create it with ``attrs()``. ``collection`` (requested episodes, retry limit, the command that
+    resumes it) updates its ``collection`` attribute, and the store is marked unfinished until the
+    caller sets its final status, so an interrupted extension of a complete store is caught.
+    ``collect`` and ``import`` both write their stores through this."""
+    repaired = None
+    if path.exists() and repair_with is not None:
+        store, repaired = repair_store(path, repair_with)
+    elif path.exists():
+        store = DemoStore.open(path, mode="r+")
+    else:
+        store = DemoStore.create(path, layout, attrs())
+    store.update_attrs(status=STATUS_COLLECTING, collection={**store.attrs["collection"], **collection})
+    return store, repaired
+
+
+def add_repair_note(report: TaskReport, repaired: RepairReport | None, start: float) -> None:
+    """Count a repair's frames and time into ``report`` and say what it kept and recorded again."""
+    if repaired is None:
+        return
+    report.repair, report.frames, report.seconds = repaired, report.frames + repaired.frames, time.perf_counter() - start
+    report.notes.append(
+        f"repaired: kept {len(repaired.intact_seeds)} intact episodes, recorded {len(repaired.recorded_seeds)} again "
+        f"(seeds {list(repaired.recorded_seeds)}), {repaired.rejected} failed attempts while repairing"
+    )
 
 
 def _record_first_success(env: MetaWorldPointCloudEnv, policy: Policy, success_hold: int, first: int, last: int) -> Recording | None:

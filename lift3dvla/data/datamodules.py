@@ -18,7 +18,7 @@ from lift3dvla.data.augment import augment_scene, check_augmentation
 from lift3dvla.data.datasets import ActionChunkDataset, GeometryPairDataset
 from lift3dvla.data.normalize import Normalizer
 from lift3dvla.data.store import DemoStore, store_path
-from lift3dvla.envs.tasks import resolve_tasks
+from lift3dvla.envs.tasks import INSTRUCTIONS, resolve_tasks
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int, task: str) -> tuple[list[int], list[int]]:
@@ -32,6 +32,24 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int, task: str)
     if val_fraction > 0 and num_episodes >= 2:
         n_val = min(max(n_val, 1), num_episodes - 1)
     return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+def resolve_store_tasks(spec: str | list[str], data_dir: str) -> list[str]:
+    """Task names as ``resolve_tasks`` reads them (``paper13``, ``all``, MetaWorld names with ``-v3``
+    optional), and besides them the name of any store in ``data_dir`` (``lift3dvla import --task NAME``:
+    a user's own task). In order, without duplicates; an unknown name that is no store raises
+    ``resolve_tasks``'s error, which lists the valid ones."""
+    tasks: list[str] = []
+    for item in spec.split(",") if isinstance(spec, str) else list(spec):
+        name = item.strip()
+        if not name:
+            continue
+        metaworld = name in ("paper13", "all") or name.removesuffix("-v3") in INSTRUCTIONS
+        own = not metaworld and store_path(data_dir, name).exists()
+        for task in [name] if own else resolve_tasks([name]):
+            if task not in tasks:
+                tasks.append(task)
+    return tasks or resolve_tasks(spec)  # nothing named: resolve_tasks says so
 
 
 class _DemoDataModule(LightningDataModule):
@@ -54,7 +72,7 @@ class _DemoDataModule(LightningDataModule):
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if max_episodes is not None and max_episodes < 1:
             raise ValueError(f"max_episodes must be >= 1 or None, got {max_episodes}")
-        self.data_dir, self.tasks = data_dir, resolve_tasks(tasks)
+        self.data_dir, self.tasks = data_dir, resolve_store_tasks(tasks, data_dir)
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.val_episodes, self.max_episodes = val_episodes, max_episodes
         self.num_points, self.action_dim = num_points, action_dim

@@ -55,7 +55,7 @@ class _MultiStoreDataset(Dataset):
 class GeometryPairDataset(_MultiStoreDataset):
     """(P_t, P_{t+d}) pairs within an episode, for GC-MAE's static and dynamic branches.
 
-    Item: points (N, 3), next_points (N, 3) float32 world frame, camera_to_world (4, 4), task (int,
+    Item: point_cloud (N, 3), next_point_cloud (N, 3) float32 world frame, camera_to_world (4, 4), task (int,
     the store's position in ``stores``).
     """
 
@@ -77,8 +77,8 @@ class GeometryPairDataset(_MultiStoreDataset):
         store, s, t, _ = self._locate(index)
         pair = store.read("point_cloud", slice(t, t + self.frame_gap + 1, self.frame_gap))  # 2 N 3
         return {
-            "points": torch.from_numpy(pair[0]),
-            "next_points": torch.from_numpy(pair[1]),
+            "point_cloud": torch.from_numpy(pair[0]),
+            "next_point_cloud": torch.from_numpy(pair[1]),
             "camera_to_world": self._poses[s],
             "task": s,
         }

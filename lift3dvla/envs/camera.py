@@ -14,7 +14,8 @@ import mujoco
 import numpy as np
 import torch
 
-from lift3dvla.geometry import camera_intrinsics, camera_to_world, depth_to_world_points
+from lift3dvla.envs.pointcloud import camera_rays
+from lift3dvla.geometry import camera_intrinsics, camera_to_world
 
 _PLAIN_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX)
 
@@ -127,9 +128,7 @@ class MujocoCamera:
         pixel at depth d lies at origin + d * ray. Cached (the same arrays) while the pose is the same."""
         key = pose.tobytes()
         if self._rays is None or self._rays[0] != key:
-            unit = depth_to_world_points(torch.ones(1, self.height, self.width), torch.from_numpy(self.intrinsics).float(), torch.from_numpy(pose))[0]
-            origin = pose[:3, 3]
-            self._rays = (key, (unit.numpy() - origin).astype(np.float32), origin.astype(np.float32))
+            self._rays = (key, *camera_rays(self.intrinsics, pose, self.height, self.width))
         return self._rays[1], self._rays[2]
 
     def render(self, data: mujoco.MjData, rgb: bool = True) -> CameraFrame:

@@ -5,9 +5,14 @@ Observation dict (METHOD.md "Observation, action"):
     point_rgb        (num_points, 3) uint8, only with point_colors=True
     rgb              (image_size, image_size, 3) uint8, only with rgb=True
     state            (4,) float32: end-effector xyz + gripper opening (MetaWorld obs[:4])
-    intrinsics       (3, 3) float32 of the camera
-    camera_to_world  (4, 4) float32 camera pose
+    intrinsics       (3, 3) float32 of the (primary) camera
+    camera_to_world  (4, 4) float32 (primary) camera pose
     instruction      str, the task's language instruction (lift3dvla.envs.tasks.INSTRUCTIONS)
+``camera`` names one camera or several, comma-separated (``"corner,corner2"``): every camera's depth
+is lifted and cropped, the points of all are fused into one cloud before FPS, and the first camera
+named is the primary one: its image is ``rgb``, its pose is ``camera_to_world`` (the lifted encoder's
+camera-aligned front face) and its name is ``camera_name``'s first entry.
+
 Actions are MetaWorld's 4-D (dx, dy, dz, grip) in [-1, 1]. Episodes truncate at ``max_steps``;
 ``info["success"]`` is reported at every step.
 
@@ -28,7 +33,7 @@ import mujoco
 import numpy as np
 
 from lift3dvla.envs.camera import MujocoCamera
-from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, DepthCrop, resample_cloud
+from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, DepthCrop, DepthView, fuse_views
 from lift3dvla.envs.tasks import instruction, metaworld_name, resolve_tasks
 
 STATE_DIM = 4
@@ -38,12 +43,23 @@ ACTION_DIM = 4
 ENV_STATE_DIM = 39
 
 
+def camera_names(camera: str | list[str] | tuple[str, ...]) -> list[str]:
+    """``"corner,corner2"`` (or a list) -> ["corner", "corner2"]; ValueError for none or a repeated name."""
+    names = [name.strip() for name in (camera.split(",") if isinstance(camera, str) else camera)]
+    if not names or not all(names):
+        raise ValueError(f"camera must name one camera or several, comma-separated (e.g. 'corner,corner2'), got {camera!r}")
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        raise ValueError(f"camera names {', '.join(repeated)} more than once in {camera!r}; name each camera once")
+    return names
+
+
 def _unbounded(shape: tuple[int, ...]) -> gym.spaces.Box:
     return gym.spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
 
 
 class MetaWorldPointCloudEnv(gym.Env):
-    """One MetaWorld v3 task (``"drawer-open"`` or ``"drawer-open-v3"``) seen by one camera."""
+    """One MetaWorld v3 task (``"drawer-open"`` or ``"drawer-open-v3"``) seen by one camera or several."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}  # MetaWorld: 5 substeps of 2.5 ms
 
@@ -68,7 +84,9 @@ class MetaWorldPointCloudEnv(gym.Env):
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self._crop = DepthCrop(crop_min, crop_max)
+        names = camera_names(camera)
+        self._crops = [DepthCrop(crop_min, crop_max) for _ in names]  # one per camera: each caches its rays
+        self._crop = self._crops[0]
         self.num_points, self.max_steps, self.render_mode = num_points, max_steps, render_mode
         self.crop_min, self.crop_max = self._crop.crop_min, self._crop.crop_max
         self.rgb, self.point_colors = rgb, point_colors
@@ -83,8 +101,16 @@ class MetaWorldPointCloudEnv(gym.Env):
         # metaworld.evaluation maps this class name back to the task.
         self.task_name = metaworld.env_dict.ALL_V3_ENVIRONMENTS[name].__name__
         self.terminate_on_success = False
-        self.camera = MujocoCamera(self.metaworld_env.model, camera, image_size, image_size)
-        self.camera_name, self.image_size = camera, image_size
+        self.cameras: list[MujocoCamera] = []
+        try:
+            for name in names:
+                self.cameras.append(MujocoCamera(self.metaworld_env.model, name, image_size, image_size))
+        except ValueError:
+            for opened in self.cameras:
+                opened.close()
+            raise
+        self.camera = self.cameras[0]  # the primary camera
+        self.camera_name, self.image_size = ",".join(names), image_size
         self._initial_seed = seed
         self._steps = 0
         self.last_raw_obs: np.ndarray | None = None
@@ -143,17 +169,20 @@ class MetaWorldPointCloudEnv(gym.Env):
 
     def _observe(self) -> tuple[dict[str, np.ndarray], int]:
         data = self.metaworld_env.data
-        image, depth = self.camera.render_images(data, rgb=self.rgb or self.point_colors)
-        pose = self.camera.camera_to_world(data)
-        # Only the pixels inside the crop box are lifted to world points (see DepthCrop).
-        points, pixels = self._crop(depth, *self.camera.world_rays(pose))
-        colors = image.reshape(-1, 3)[pixels] if self.point_colors else None
-        cloud = resample_cloud(points, self.num_points, colors, self.crop_min, self.crop_max)
+        views, image = [], None
+        for camera in self.cameras:
+            rendered, depth = camera.render_images(data, rgb=self.point_colors or (self.rgb and camera is self.camera))
+            image = rendered if camera is self.camera else image
+            colors = rendered.reshape(-1, 3) if self.point_colors else None
+            views.append(DepthView(depth, *camera.world_rays(camera.camera_to_world(data)), colors))
+        # Only the pixels inside the crop box are lifted to world points (see DepthCrop); all cameras' points
+        # are fused before FPS.
+        cloud = fuse_views(views, self._crops, self.num_points, colors=self.point_colors)
         obs = {
             "point_cloud": cloud.points,
             "state": self.last_raw_obs[:STATE_DIM].astype(np.float32),
             "intrinsics": self.camera.intrinsics.astype(np.float32),
-            "camera_to_world": pose.copy(),
+            "camera_to_world": self.camera.camera_to_world(data).copy(),
             "instruction": self.instruction,
         }
         if self.point_colors:
@@ -162,6 +191,26 @@ class MetaWorldPointCloudEnv(gym.Env):
             obs["rgb"] = image
         return obs, cloud.source_count
 
+    def camera_parameters(self) -> list[dict]:
+        """Every camera's name, image size, intrinsics (3, 3) and camera-to-world pose (4, 4) (MuJoCo
+        convention), primary first, as plain lists (a store's ``cameras`` attribute)."""
+        data = self.metaworld_env.data
+        return [
+            {
+                "name": camera.name,
+                "height": camera.height,
+                "width": camera.width,
+                "intrinsics": camera.intrinsics.tolist(),
+                "camera_to_world": camera.camera_to_world(data).tolist(),
+            }
+            for camera in self.cameras
+        ]
+
+    def render_views(self, rgb: bool = True) -> list:
+        """A fresh render of every camera (``CameraFrame``: rgb, depth in metres, points, intrinsics,
+        pose), primary first: the raw RGB-D of the current state, e.g. to write an import file."""
+        return [camera.render(self.metaworld_env.data, rgb=rgb) for camera in self.cameras]
+
     def render(self) -> np.ndarray | None:
         """The camera's current RGB image (H, W, 3) uint8 with render_mode="rgb_array", else None."""
         if self.render_mode != "rgb_array":
@@ -169,5 +218,6 @@ class MetaWorldPointCloudEnv(gym.Env):
         return self.camera.render_images(self.metaworld_env.data, rgb=True)[0]
 
     def close(self) -> None:
-        self.camera.close()
+        for camera in self.cameras:
+            camera.close()
         self.metaworld_env.close()

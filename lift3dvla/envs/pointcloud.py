@@ -1,7 +1,10 @@
-"""Workspace point clouds from a camera: crop to a world-frame box, then farthest point sampling.
+"""Workspace point clouds from cameras: lift depth, crop to a world-frame box, fuse the cameras, then
+farthest point sampling.
 
 METHOD.md "Point clouds from depth": crop in world coordinates, FPS to a fixed count, repeat points
 when too few survive the crop (the count is kept so stores can say so), and an empty crop is an error.
+``collect`` (MetaWorld renders) and ``import`` (a user's RGB-D or clouds) both go through
+``camera_rays`` -> ``DepthCrop`` -> ``fuse_views`` / ``sample_cloud`` -> ``resample_cloud``.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import fpsample
 import numpy as np
 import torch
 
-from lift3dvla.geometry import crop_mask, resample_indices
+from lift3dvla.geometry import crop_mask, depth_to_world_points, resample_indices
 from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
 
 # The crop box (world frame, metres) of the environments, the collector and the CLI: MetaWorld's
@@ -35,6 +38,30 @@ class CloudSample:
     points: np.ndarray
     colors: np.ndarray | None
     source_count: int
+
+
+@dataclass
+class DepthView:
+    """One camera's depth image ready for lifting. depth: (H, W) float32 metres along the optical axis
+    (<= 0 or NaN: no reading, never lifted); rays: (H*W, 3) world offsets at unit depth and origin (3,)
+    (``camera_rays``); colors: (H*W, 3) uint8 pixel colours or None."""
+
+    depth: np.ndarray
+    rays: np.ndarray
+    origin: np.ndarray
+    colors: np.ndarray | None = None
+
+
+def camera_rays(intrinsics: np.ndarray, camera_to_world: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel world offsets at unit depth (H*W, 3) float32 and the camera origin (3,) float32 of a
+    MuJoCo-convention camera (looking along -z, y up; ``lift3dvla.geometry.camera``), so that a pixel
+    at depth d lies at origin + d * ray. intrinsics: (3, 3), camera_to_world: (4, 4)."""
+    # float32 throughout, as MetaWorld's renders: stores recorded before this function stay bit-identical.
+    pose = np.asarray(camera_to_world, dtype=np.float32)
+    k = torch.from_numpy(np.asarray(intrinsics, dtype=np.float32))
+    unit = depth_to_world_points(torch.ones(1, height, width), k, torch.from_numpy(pose))[0]
+    origin = pose[:3, 3]
+    return (unit.numpy() - origin).astype(np.float32), origin.astype(np.float32)
 
 
 def check_crop_box(crop_min, crop_max) -> None:
@@ -113,7 +140,25 @@ class DepthCrop:
         (M, 3) float32 and their pixel indices (M,) in row-major order."""
         near, far = self._intervals(rays, origin)
         d = depth.reshape(-1)
-        pixels = np.flatnonzero((d >= near) & (d <= far))
+        # A depth <= 0 is no reading (real sensors write 0; NaN fails every comparison): never lifted,
+        # also where the camera sits inside the box and the ray's interval starts below 0.
+        pixels = np.flatnonzero((d >= near) & (d <= far) & (d > 0))
         points = d[pixels, None] * rays[pixels] + origin
         exact = crop_mask(torch.from_numpy(points), self.crop_min, self.crop_max).numpy()
         return points[exact], pixels[exact]
+
+
+def fuse_views(views: list[DepthView], crops: list[DepthCrop], num_points: int, colors: bool = False) -> CloudSample:
+    """One cloud from several cameras: each view's pixels in the box lifted by its own ``DepthCrop``
+    (one per camera: it caches that camera's ray intervals), the points of all views concatenated, then
+    brought to ``num_points`` by ``resample_cloud`` (exact FPS). colors: keep the pixels' colours."""
+    points, point_colors = [], []
+    for view, crop in zip(views, crops, strict=True):
+        inside, pixels = crop(view.depth, view.rays, view.origin)
+        points.append(inside)
+        if colors:
+            point_colors.append(view.colors[pixels])
+    first = crops[0]
+    return resample_cloud(
+        np.concatenate(points), num_points, np.concatenate(point_colors) if colors else None, first.crop_min, first.crop_max
+    )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
@@ -43,9 +44,16 @@ def scripted_policy(task: str) -> Policy:
     return ENV_POLICY_MAP[metaworld_name(task)]()
 
 
-def record_demonstration(env: MetaWorldPointCloudEnv, policy: Policy, seed: int, success_hold: int = 5) -> Demonstration:
+def record_demonstration(
+    env: MetaWorldPointCloudEnv,
+    policy: Policy,
+    seed: int,
+    success_hold: int = 5,
+    on_frame: Callable[[MetaWorldPointCloudEnv], None] | None = None,
+) -> Demonstration:
     """Roll the scripted policy out from ``env.reset(seed=seed)`` until success has held for
-    ``success_hold`` steps or the episode truncates."""
+    ``success_hold`` steps or the episode truncates. ``on_frame(env)`` is called at every recorded frame,
+    before its action is taken (e.g. to render the cameras' raw RGB-D, ``scripts/import_example.py``)."""
     if success_hold < 1:
         raise ValueError(f"success_hold must be >= 1, got {success_hold}")
     obs, info = env.reset(seed=seed)
@@ -59,6 +67,8 @@ def record_demonstration(env: MetaWorldPointCloudEnv, policy: Policy, seed: int,
             action = np.clip(policy.get_action(env.last_raw_obs), -1.0, 1.0).astype(np.float32)
         for key in observed:
             buffers[key].append(obs[key])
+        if on_frame is not None:
+            on_frame(env)
         buffers["action"].append(action)
         buffers["crop_count"].append(np.int32(info["crop_count"]))
         buffers["env_state"].append(env.last_raw_obs.astype(np.float32))  # the simulator's state at o_t

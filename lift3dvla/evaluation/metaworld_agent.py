@@ -3,11 +3,10 @@ evaluation harness can score lift3dvla checkpoints."""
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import torch
 
+from lift3dvla.models.action_queue import ActionQueues
 from lift3dvla.training.policy import observation_batch
 
 
@@ -18,26 +17,19 @@ class MetaWorldAgent:
 
     def __init__(self, policy) -> None:
         self.policy = policy.eval()
-        self.queues: list[deque] = []
+        self.actions = ActionQueues(policy.execute_steps)
 
     def reset(self, env_mask: np.ndarray) -> None:
-        if len(self.queues) != len(env_mask):
-            self.queues = [deque() for _ in env_mask]
-        for i, done in enumerate(env_mask):
-            if done:
-                self.queues[i].clear()
+        self.actions.reset(list(env_mask))
 
     @torch.no_grad()
     def eval_action(self, observations: dict[str, np.ndarray]) -> np.ndarray:
         num_envs = len(next(iter(observations.values())))
-        if len(self.queues) != num_envs:
-            self.queues = [deque() for _ in range(num_envs)]
-        need = [i for i in range(num_envs) if not self.queues[i]]
-        if need:
-            rows = [observation_batch({k: v[i] for k, v in observations.items()}, self.policy.device) for i in need]
-            batch = {k: [x for r in rows for x in r[k]] if isinstance(rows[0][k], list) else torch.cat([r[k] for r in rows])
-                     for k in rows[0]}
-            chunks = self.policy.predict_action_chunk(batch)[:, : self.policy.execute_steps].float().cpu().numpy()
-            for i, chunk in zip(need, chunks):
-                self.queues[i].extend(chunk)
-        return np.clip(np.stack([q.popleft() for q in self.queues]), -1.0, 1.0)
+        return np.clip(self.actions.pop(num_envs, lambda envs: self._plan(observations, envs)), -1.0, 1.0)
+
+    def _plan(self, observations: dict[str, np.ndarray], envs: list[int]) -> torch.Tensor:
+        """(len(envs), H, A): the chunks of the chosen envs, planned in one batch."""
+        rows = [observation_batch({k: v[i] for k, v in observations.items()}, self.policy.device) for i in envs]
+        batch = {k: [x for r in rows for x in r[k]] if isinstance(rows[0][k], list) else torch.cat([r[k] for r in rows])
+                 for k in rows[0]}
+        return self.policy.predict_action_chunk(batch)

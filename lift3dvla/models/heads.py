@@ -3,7 +3,25 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error over the valid steps of action chunks: pred, target (B, H, A), mask (B, H)
+    (1: a step of the episode, 0: padding past its end; None: all valid) -> scalar.
+
+    In float32 at least with autocast off, whatever precision the forward ran in: under bf16-mixed a
+    head's output is bfloat16, and the error, its square and the sums stay in float32 (the weights'
+    gradients start from them).
+    """
+    dtype = torch.promote_types(torch.promote_types(pred.dtype, target.dtype), torch.float32)
+    with torch.autocast(pred.device.type, enabled=False):
+        error = F.mse_loss(pred.to(dtype), target.to(dtype), reduction="none")  # B H A
+        if mask is None:
+            return error.mean()
+        mask = mask[..., None].to(error)
+        return (error * mask).sum() / (mask.sum() * error.shape[-1]).clamp_min(1)
 
 
 class MLPActionHead(nn.Module):

@@ -15,6 +15,8 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 from transformers import DynamicCache, LlamaModel
 
+from lift3dvla.models.heads import masked_mse
+
 
 def action_layers(num_layers: int, num_action_layers: int, layer_stride: int) -> list[int]:
     """The 1-based LLM layers that predict actions: l_i = L - s*(n-1-i), i = 0..n-1, ending at L.
@@ -139,11 +141,7 @@ class LayerwiseActionModel(nn.Module):
         noise = torch.randn_like(actions)
         timesteps = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (len(actions),), device=actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, timesteps)
-        error = (self(prefix, noisy, timesteps) - noise).pow(2)
-        if mask is None:
-            return error.mean()
-        mask = mask[..., None].to(error)
-        return (error * mask).sum() / (mask.sum() * error.shape[-1]).clamp_min(1)
+        return masked_mse(self(prefix, noisy, timesteps), noise, mask)
 
     @torch.no_grad()
     def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool = True) -> torch.Tensor:

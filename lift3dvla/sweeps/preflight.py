@@ -43,6 +43,9 @@ from typing import Any, Iterator
 
 from lightning.pytorch import Callback
 
+from lift3dvla.parsing import debug_enabled, innermost_error, setting_errors
+from lift3dvla.parsing.lightning import CheckedLightningCLI, condensed_parse_error, run_lightning_cli
+from lift3dvla.errors import first_line
 from lift3dvla.sweeps.spec import Point, Sweep, SweepError
 from lift3dvla.sweeps.stages import fit_args
 
@@ -94,9 +97,6 @@ def preflight(sweep: Sweep, points: list[Point]) -> None:
 
 def build_stage(stage: str, args: list[str], where: str, stand_ins: dict[str, str]):
     """``lift3dvla fit <args>`` built and set up, stopped before its first step; the LightningCLI."""
-    from lift3dvla.cli import debug_enabled
-    from lift3dvla.cli.lightning import CheckedLightningCLI, condensed_parse_error, run_lightning_cli
-
     seen: dict[str, Any] = {"config": {}, "built": {}}
 
     class PreflightCLI(CheckedLightningCLI):
@@ -208,8 +208,6 @@ def failing_field(error: BaseException, config: dict, built: dict[int, str]) -> 
             key = found or key
     if key is None:
         return None
-    from lift3dvla.cli import innermost_error
-
     arg = _named_arg(str(innermost_error(error)), entries.get(key, (None, {}))[1])
     return f"{key}.init_args.{arg}" if arg else key
 
@@ -232,9 +230,6 @@ def _named_arg(message: str, init_args: dict) -> str | None:
 
 def _what(error: BaseException, stand_ins: dict[str, str]) -> str:
     """The first line of the error an ``__init__`` or setup raised, as ``lift3dvla fit`` shows it."""
-    from lift3dvla.cli import innermost_error, setting_errors
-    from lift3dvla.errors import first_line
-
     inner = innermost_error(error)
     text = first_line(inner)
     for path, name in stand_ins.items():

@@ -86,6 +86,9 @@ class Sweep:
     # fills in the rest of the same study.
     only_points: tuple[str, ...] | None = None
     only_seeds: tuple[int, ...] | None = None
+    # Config files read after every override, per fit stage: the smoke run's toy-size files
+    # (``lift3dvla.sweeps.smoke``). Not part of the definition either.
+    last_configs: dict[str, list[str]] = field(default_factory=dict)
 
     def definition(self) -> dict:
         """What makes two runs the same study (stored with it; report metadata left out)."""

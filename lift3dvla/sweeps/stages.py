@@ -53,17 +53,21 @@ def cli_value(value: Any) -> str:
     return json.dumps(value) if isinstance(value, (dict, list)) else str(value)
 
 
-def _option(name: str) -> str:
+def option_name(name: str) -> str:
+    """An eval option's command-line form: ``max_steps`` -> ``--max-steps``."""
     return "--" + name.replace("_", "-")
 
 
 def fit_args(sweep: Sweep, point: Point, stage: str, *, seed: int, save_dir: str, trial: int, trial_id: int,
              encoder: str | None) -> list[str]:
-    """``fit`` arguments of a pretrain or finetune stage: base configs, overrides, seed, logger, pruning."""
+    """``fit`` arguments of a pretrain or finetune stage: base configs, overrides, the last configs (a smoke
+    run's), seed, logger, pruning."""
     args = ["fit"]
     for config in sweep.configs[stage]:
         args += ["-c", str(resolve_config(config) or config)]
     args += [f"--{key}={cli_value(value)}" for key, value in point.overrides.get(stage, [])]
+    for config in sweep.last_configs.get(stage, []):
+        args += ["-c", str(resolve_config(config) or config)]
     if stage == "finetune" and encoder is not None:
         args.append(f"--model.init_args.encoder_path={encoder}")
     args += [f"--seed_everything={seed}", f"--trainer.logger.init_args.save_dir={save_dir}",
@@ -83,7 +87,7 @@ def eval_options(sweep: Sweep, point: Point) -> dict[str, Any]:
 def eval_args(sweep: Sweep, point: Point, ckpt: str, out: str) -> list[str]:
     args = ["eval", "--ckpt", ckpt, "--out", out, "--no-progress"]
     for name, value in eval_options(sweep, point).items():
-        args += [_option(name), ",".join(map(str, value)) if isinstance(value, list) else cli_value(value)]
+        args += [option_name(name), ",".join(map(str, value)) if isinstance(value, list) else cli_value(value)]
     return args
 
 

@@ -4,37 +4,14 @@ instantiated, nothing is trained), eval options against ``lift3dvla eval``'s par
 
 from __future__ import annotations
 
-import contextlib
-import io
 import logging
-import warnings
 
+from lift3dvla.parsing import build_eval_parser
+from lift3dvla.parsing.lightning import parse_fit
 from lift3dvla.sweeps.spec import Point, Sweep, SweepError
-from lift3dvla.sweeps.stages import RUNNER_EVAL, _option, eval_options, fit_args, resolve_config
+from lift3dvla.sweeps.stages import RUNNER_EVAL, eval_options, fit_args, option_name, resolve_config
 
 EXAMPLE_TRIAL = {"save_dir": "runs/sweeps/check", "trial": 0, "trial_id": 0}
-
-
-def _parse_fit(args: list[str]) -> str | None:
-    """The parser's complaint about ``fit`` args, or None when they parse."""
-    from lightning.pytorch import LightningDataModule, LightningModule
-    from lightning.pytorch.cli import LightningCLI
-
-    class ParseOnly(LightningCLI):
-        def instantiate_classes(self) -> None:  # parse and check types only
-            pass
-
-        def _set_seed(self) -> None:
-            pass
-
-    try:
-        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # LightningCLI's note on args given beside sys.argv
-            ParseOnly(LightningModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                      run=False, args=args, parser_kwargs={"exit_on_error": False})
-    except (Exception, SystemExit) as error:  # jsonargparse's ArgumentError, or an exit from a bad config file
-        return str(error).strip() or repr(error)
-    return None
 
 
 def _where(sweep: Sweep, point: Point, stage: str) -> str:
@@ -50,15 +27,13 @@ def validate(sweep: Sweep, points: list[Point]) -> None:
             if resolve_config(config) is None:
                 raise SweepError(f"presets.{sweep.preset}.{stage}[{i}]: config file {config} not found (relative paths: "
                                  f"from the current directory or the project root)")
-    from lift3dvla.cli.eval import build_parser
-
-    options = {opt for action in build_parser()._actions for opt in action.option_strings}
+    options = {opt for action in build_eval_parser()._actions for opt in action.option_strings}
     checked: set[tuple] = set()
     for point in points:
         for stage in point.stages:
             if stage == "evaluate":
                 for name in eval_options(sweep, point):
-                    if _option(name) not in options:
+                    if option_name(name) not in options:
                         raise SweepError(f"{_where(sweep, point, stage)}: {name!r} is not an option of lift3dvla eval; allowed: "
                                          f"{', '.join(sorted(o[2:] for o in options if o.startswith('--') and o[2:] not in RUNNER_EVAL))}")
                 continue
@@ -67,7 +42,7 @@ def validate(sweep: Sweep, points: list[Point]) -> None:
             if key in checked:
                 continue
             checked.add(key)
-            error = _parse_fit(args[1:])  # run=False: no subcommand
+            error = parse_fit(args[1:])  # run=False: no subcommand
             if error is not None:
                 raise SweepError(f"{_where(sweep, point, stage)}: the {stage} config does not accept these overrides:\n"
                                  f"{_short(error)}\n(check the names with: lift3dvla {' '.join(args[:3])} --print_config)")

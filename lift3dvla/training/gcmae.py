@@ -12,7 +12,7 @@ from lift3dvla.training.optim import adamw_cosine
 
 
 class GCMAE(LightningModule):
-    """GC-MAE pretraining. Batches are dicts with ``points`` and ``next_points`` (B, N, 3) world frame
+    """GC-MAE pretraining. Batches are dicts with ``point_cloud`` and ``next_point_cloud`` (B, N, 3) world frame
     and ``camera_to_world`` (B, 4, 4) (``lift3dvla.data.GeometryDataModule``).
 
     Args:
@@ -71,21 +71,21 @@ class GCMAE(LightningModule):
         if bool((self.model.reference_shape == 0).all()):
             groups = []
             for _, batch in zip(range(self.hparams.reference_batches), self.trainer.train_dataloader):
-                points, next_points = batch["points"].to(self.device), batch["next_points"].to(self.device)
+                points, next_points = batch["point_cloud"].to(self.device), batch["next_point_cloud"].to(self.device)
                 groups.append(self.model.group(points, next_points).neighborhoods.flatten(0, 1))
             self.model.reference_shape.copy_(fit_reference_shape(torch.cat(groups)))
 
     def forward(self, batch: dict) -> GCMAEOutput:
-        return self.model(batch["points"], batch["next_points"], batch.get("camera_to_world"))
+        return self.model(batch["point_cloud"], batch["next_point_cloud"], batch.get("camera_to_world"))
 
     def _common_step(self, batch: dict, stage: str) -> GCMAEOutput:
-        frames = self.model.group(batch["points"], batch["next_points"])
+        frames = self.model.group(batch["point_cloud"], batch["next_point_cloud"])
         out = self.model.forward_grouped(frames, batch.get("camera_to_world"))
         metrics = {f"{stage}/loss": out.loss, f"{stage}/static": out.static, f"{stage}/dynamic": out.dynamic}
         if stage != "train":  # what trivial predictors score on the same groups
             references = self.model.references(frames, out.mask)
             metrics.update({f"{stage}/static_reference": references.static, f"{stage}/dynamic_copy_reference": references.dynamic_copy})
-        self.log_dict(metrics, prog_bar=stage == "train", batch_size=batch["points"].shape[0], sync_dist=stage != "train")
+        self.log_dict(metrics, prog_bar=stage == "train", batch_size=batch["point_cloud"].shape[0], sync_dist=stage != "train")
         return out
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from collections import deque
 from typing import Literal, get_args
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from lightning.pytorch import LightningModule
 from torch import nn
 
 from lift3dvla.data.normalize import Normalizer
 from lift3dvla.models import LiftedPointEncoder, MLPActionHead, PointNetEncoder, load_lifted_encoder
+from lift3dvla.models.action_queue import ActionQueues
 from lift3dvla.models.encoder import POOLINGS, Pooling, Trainable, pooled_dim
+from lift3dvla.models.heads import masked_mse
 from lift3dvla.training.optim import adamw_cosine
 
 Observation = Literal["points", "rgb"]
@@ -29,18 +29,18 @@ class PolicyMixin:
     """
 
     execute_steps: int
-    _queue: deque
+    _actions: ActionQueues
 
     def reset(self) -> None:
-        self._queue = deque()
+        self._actions = ActionQueues(self.execute_steps)
 
     @torch.no_grad()
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        if not getattr(self, "_queue", None):
-            self.eval()
-            chunk = self.predict_action_chunk(observation_batch(observation, self.device))[0, : self.execute_steps]  # E A
-            self._queue = deque(chunk.float().cpu().numpy())
-        return self._queue.popleft()
+        return self._actions.pop(1, lambda envs: self._plan(observation))[0]
+
+    def _plan(self, observation: dict[str, np.ndarray]) -> torch.Tensor:
+        self.eval()
+        return self.predict_action_chunk(observation_batch(observation, self.device))  # 1 H A
 
 
 def env_settings(store_attrs: dict) -> dict:
@@ -116,6 +116,13 @@ class DemonstrationPolicy(PolicyMixin, LightningModule):
         self.state_normalizer = Normalizer(state_dim)
         self.action_normalizer = Normalizer(action_dim)
         self.head = self.make_head(state_dim, action_dim)
+
+    def configure_model(self) -> None:
+        # Lightning's WeightAveraging callbacks (EMAWeightAveraging: the ``+ema`` rows) copy the module in
+        # their own ``setup``, which runs before ours, calling this hook first: so the copy has the head and
+        # the data's normalisers. Lightning calls it again after ``setup``; adopting the data twice changes nothing.
+        if self._trainer is not None and self._trainer.state.fn is not None:
+            self.setup(self._trainer.state.fn.value)
 
     def setup(self, stage: str) -> None:
         datamodule = getattr(self.trainer, "datamodule", None)
@@ -263,8 +270,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
         horizon = self.hparams.horizon
         pred = self.head(self.features(batch))  # B H A
         target = self.action_normalizer(batch["action"][:, :horizon].float())
-        mask = batch["action_mask"][:, :horizon].unsqueeze(-1).to(pred)
-        return (F.mse_loss(pred, target, reduction="none") * mask).sum() / (mask.sum() * pred.shape[-1]).clamp_min(1)
+        return masked_mse(pred, target, batch["action_mask"][:, :horizon])
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict:
         if self.hparams.lr_schedule == "cosine":  # AdamW without weight decay is Adam

@@ -14,7 +14,7 @@ class SaveRankWeights(Callback):
         self.seen: list[torch.Tensor] = []
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self.seen.append(batch["points"].flatten(1).detach().clone())  # the whole cloud identifies a frame
+        self.seen.append(batch["point_cloud"].flatten(1).detach().clone())  # the whole cloud identifies a frame
 
     def on_fit_end(self, trainer, pl_module) -> None:
         os.makedirs(self.out_dir, exist_ok=True)

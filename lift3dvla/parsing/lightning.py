@@ -1,11 +1,17 @@
-"""LightningCLI entry point: any LightningModule / LightningDataModule by class path or config."""
+"""``lift3dvla fit``'s LightningCLI: one-line parse errors, a ``--ckpt_path`` read safely first, and a
+parse-only run for the sweeps' override check."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import sys
+import warnings
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+
+from lift3dvla.parsing import debug_enabled
 
 
 def condensed_parse_error(message: str) -> str:
@@ -30,8 +36,6 @@ class OneLineErrorParser(LightningArgumentParser):
     jsonargparse's full report."""
 
     def error(self, message: str, ex: Exception | None = None):
-        from lift3dvla.cli import debug_enabled
-
         if debug_enabled() or not self.exit_on_error:
             return super().error(message, ex)
         command = self.prog.split()[-1] if self.prog else "fit"
@@ -57,7 +61,7 @@ class CheckedLightningCLI(LightningCLI):
 
 def run_lightning_cli(args: list[str], cli_class: type[LightningCLI] | None = None, **kwargs) -> LightningCLI:
     """``lift3dvla fit ...``; the sweep's pre-flight builds a trial's stage through here too (a
-    ``cli_class`` of its own, ``run=False`` among ``kwargs``)."""
+    ``cli_class`` of its own, ``run=False`` among ``kwargs``), and ``parse_fit`` parses one."""
     # Rendering (rollout callbacks, data collection) must be configured before MuJoCo loads.
     from lift3dvla.envs.rendering import configure_rendering
 
@@ -73,3 +77,23 @@ def run_lightning_cli(args: list[str], cli_class: type[LightningCLI] | None = No
         save_config_kwargs={"overwrite": True},
         **kwargs,
     )
+
+
+class _ParseOnly(CheckedLightningCLI):
+    def instantiate_classes(self) -> None:  # parse and check types only
+        pass
+
+    def _set_seed(self) -> None:
+        pass
+
+
+def parse_fit(args: list[str]) -> str | None:
+    """jsonargparse's complaint about ``fit`` arguments (without the subcommand: configs and overrides),
+    or None when they parse; no class is instantiated."""
+    try:
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # LightningCLI's note on args given beside sys.argv
+            run_lightning_cli(args, cli_class=_ParseOnly, run=False, parser_kwargs={"exit_on_error": False})
+    except (Exception, SystemExit) as error:  # jsonargparse's ArgumentError, or an exit from a bad config file
+        return str(error).strip() or repr(error)
+    return None

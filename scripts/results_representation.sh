@@ -10,7 +10,8 @@
 #    button-press: the "before" encoder); 3. PointNet policies (configs/policy/mlp-cpu.yaml) on the probe
 #    tasks; 4. probes of every encoder (docs/results/representation/probe-<row>.json); 5. the single-task
 #    policy on SETS_TASK with encoder_trainable lora, lift3d and all, each scored by 50 rollouts
-#    (25 on each of evaluation seeds 1 and 2; the fit's checkpoint choice saw only seed 0).
+#    (25 on each of evaluation seeds 1 and 2; the fit's checkpoint choice saw only seed 0); 6. GC-MAE with
+#    decoder_positions: queries (runs/gcmae-cpu/paper13-queries) and its probe (row gcmae-queries).
 # Rerunning skips what is done; every fit resumes from its last.ckpt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -97,4 +98,9 @@ gcmae before --data.init_args.tasks button-press --data.init_args.frame_gap 1 --
   --trainer.val_check_interval 50 --model.init_args.dynamic_residual false \
   --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
 probe before runs/gcmae-cpu/before/checkpoints/encoder.pt
+
+# 6. The decoders add positions to the mask queries only (decoder_positions: queries), so the encoder's
+# own tokens must say where they are (the dynamic branch has no queries): the preset's budget otherwise.
+gcmae paper13-queries --model.init_args.decoder_positions queries
+probe gcmae-queries runs/gcmae-cpu/paper13-queries/checkpoints/encoder.pt
 log "done: $OUT"

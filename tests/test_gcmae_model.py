@@ -190,3 +190,27 @@ def test_full_loss_weights_the_dynamic_branch():
 def test_bad_settings_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         small_model(**kwargs)
+
+
+@pytest.mark.parametrize("decoder_positions", ["all", "queries"])
+def test_decoder_positions_reach_the_decoders_as_configured(decoder_positions, monkeypatch):
+    # The encoder is made blind to positions, so a decoder output that moves with them read them itself.
+    torch.manual_seed(0)
+    model = small_model(decoder_positions=decoder_positions, dynamic_residual=False)
+    monkeypatch.setattr(model, "encode_visible", lambda tokens, positions, mask: gather_points(tokens, mask.visible))
+    frames = model.group(*clouds()[:2])
+    base = torch.randn(3, G, model.encoder.embed_dim)
+    outputs = []
+    for positions in (base, base + torch.randn_like(base)):
+        monkeypatch.setattr(model.encoder, "lifted_positions", lambda centers, camera_to_world, p=positions: p)
+        outputs.append(model.forward_grouped(frames, generator=torch.Generator().manual_seed(3)))
+    first, second = outputs
+    assert torch.equal(first.mask.visible, second.mask.visible)
+    assert not torch.allclose(first.static_pred, second.static_pred)  # the queries' positions, in both modes
+    dynamic_moved = not torch.allclose(first.dynamic_pred, second.dynamic_pred)
+    assert dynamic_moved == (decoder_positions == "all")
+
+
+def test_unknown_decoder_positions_are_refused_by_name():
+    with pytest.raises(ValueError, match="decoder_positions must be one of"):
+        small_model(decoder_positions="visible")

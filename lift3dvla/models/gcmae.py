@@ -20,6 +20,8 @@ from lift3dvla.models.masking import MaskType, TokenMask, mask_tokens, num_maske
 
 Objective = Literal["full", "static", "dynamic"]
 OBJECTIVES = ("full", "static", "dynamic")
+DecoderPositions = Literal["all", "queries"]
+DECODER_POSITIONS = ("all", "queries")
 
 
 class PointDecoder(nn.Module):
@@ -117,6 +119,10 @@ class GCMAEModel(nn.Module):
             frame (forecast = current neighbourhood + output), so a branch that learned no motion
             scores exactly the copy reference and anything below it is learned dynamics; False: it
             predicts the next frame's points outright, re-learning the visible geometry first.
+        decoder_positions: where the decoders add the lifted positions before each block: "all"
+            (Point-MAE: visible tokens and mask queries) or "queries" (the mask queries only, so the
+            encoder's visible tokens have to carry where they are: the dynamic branch, which has no
+            queries, then reads positions only from the encoder's output).
     """
 
     def __init__(
@@ -129,8 +135,11 @@ class GCMAEModel(nn.Module):
         objective: Objective = "full",
         dynamic_weight: float = 1.0,
         dynamic_residual: bool = True,
+        decoder_positions: DecoderPositions = "all",
     ) -> None:
         super().__init__()
+        if decoder_positions not in DECODER_POSITIONS:
+            raise ValueError(f"decoder_positions must be one of {DECODER_POSITIONS}, got {decoder_positions!r}")
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
         if dynamic_weight < 0:
@@ -140,7 +149,7 @@ class GCMAEModel(nn.Module):
         num_masked_tokens(encoder.tokenizer.num_groups, mask_ratio)  # fail now, not at the first batch
         self.encoder = encoder
         self.mask_ratio, self.mask_type, self.objective, self.dynamic_weight = mask_ratio, mask_type, objective, dynamic_weight
-        self.dynamic_residual = dynamic_residual
+        self.dynamic_residual, self.decoder_positions = dynamic_residual, decoder_positions
         dim, k = encoder.embed_dim, encoder.tokenizer.group_size
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
         nn.init.trunc_normal_(self.mask_token, std=0.02)
@@ -186,6 +195,8 @@ class GCMAEModel(nn.Module):
         mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
         visible = self.encode_visible(tokens, positions, mask)
         visible_pos = gather_points(positions, mask.visible)
+        if self.decoder_positions == "queries":  # the encoder's output must say where each visible token is
+            visible_pos = torch.zeros_like(visible_pos)
         static = dynamic = centers.new_zeros(())
         static_pred = dynamic_pred = None
 

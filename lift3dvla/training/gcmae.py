@@ -6,7 +6,7 @@ import torch
 from lightning.pytorch import LightningModule
 
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.gcmae import GCMAEModel, GCMAEOutput, Objective, fit_reference_shape
+from lift3dvla.models.gcmae import DecoderPositions, GCMAEModel, GCMAEOutput, Objective, fit_reference_shape
 from lift3dvla.models.masking import MaskType
 from lift3dvla.training.optim import adamw_cosine
 
@@ -18,8 +18,8 @@ class GCMAE(LightningModule):
     Args:
         encoder: the lifted encoder; its ``trainable`` declares what learns (LoRA + tokenizer for a
             pretrained backbone, everything for the from-scratch CPU default).
-        mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual:
-            see GCMAEModel.
+        mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual,
+            decoder_positions: see GCMAEModel.
         lr, weight_decay, betas, warmup_fraction: AdamW with cosine decay after linear warm-up.
         reference_batches: training batches the static reference shape is fitted on at the start of
             fitting (``GCMAEModel.reference_shape``); validation logs ``val/static_reference`` and
@@ -36,6 +36,7 @@ class GCMAE(LightningModule):
         objective: Objective = "full",
         dynamic_weight: float = 1.0,
         dynamic_residual: bool = True,
+        decoder_positions: DecoderPositions = "all",
         lr: float = 1e-4,
         weight_decay: float = 0.05,
         betas: tuple[float, float] = (0.9, 0.999),
@@ -48,7 +49,8 @@ class GCMAE(LightningModule):
         self.save_hyperparameters()
         encoder = encoder if encoder is not None else LiftedPointEncoder()
         self.model = GCMAEModel(
-            encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual
+            encoder, mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual,
+            decoder_positions,
         )
 
     @property

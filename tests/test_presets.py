@@ -237,3 +237,59 @@ def test_sweep_dry_run_smoke_runs_one_paper_cell_to_eval(rgb_store_dir, tmp_path
     assert [line.split(":")[0].strip() for line in out.out.splitlines() if "smoke " in line and ": ok" in line] == \
         ["smoke pretrain", "smoke finetune", "smoke evaluate"], out.out
     assert not list(tmp_path.iterdir())  # a dry run writes nothing
+
+
+# --- scripts/gpu_check.sh: the paper presets for a few steps on one GPU ----------------------------
+
+def _gpu_check():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gpu_check", ROOT / "scripts" / "gpu_check.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("preset,weights_at", [("configs/gcmae/paper.yaml", "encoder"), ("configs/policy/mlp-paper.yaml", None),
+                                               ("configs/policy/vla-paper.yaml", "model")])
+def test_gpu_check_keeps_each_presets_accelerator_strategy_and_weights_after_its_smoke_file(preset, weights_at, tmp_path,
+                                                                                            monkeypatch):
+    """What the GPU run reads after the smoke file, checked on a CPU: the preset's strategy (vla-paper's
+    FSDP), and local weights at the preset's own pretrained_path, in a config that parses."""
+    gpu_check = _gpu_check()
+    config = _yaml(preset)
+    weights = str(tmp_path / "weights") if weights_at else None
+    kept = gpu_check.kept_settings(config, preset, "gpu", 1, weights)
+    assert kept["trainer"]["strategy"] == config["trainer"].get("strategy", "auto")
+    assert "precision" not in kept["trainer"]  # the preset's bf16-mixed, never touched by the smoke file
+    if weights_at == "encoder":
+        assert kept["model"]["init_args"]["encoder"]["init_args"]["pretrained_path"] == weights
+    elif weights_at == "model":
+        assert kept["model"]["init_args"]["pretrained_path"] == weights
+    else:
+        assert "model" not in kept
+    (tmp_path / "kept.yaml").write_text(yaml.safe_dump(kept))
+    monkeypatch.setattr(sys, "argv", ["lift3dvla"])
+    args = gpu_check.fit_args(ROOT / preset, ROOT / _smoke(preset), tmp_path / "kept.yaml", tmp_path, 5, 16)
+    assert parse_fit([*args, "--model.init_args.encoder_path", "e.pt"] if weights_at != "encoder" else args) is None
+
+
+@pytest.mark.slow
+def test_gpu_check_runs_the_paper_chain_in_cpu_mode(tmp_path):
+    """``scripts/gpu_check.sh --cpu``: collect, stage 1's encoder.pt into both stage-2 presets, bf16-mixed,
+    a samples/s per stage and the closing JSON line."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "PYTHON": sys.executable, "GPU_CHECK_DIR": str(tmp_path), "STEPS": "2"}
+    run = subprocess.run(["bash", str(ROOT / "scripts/gpu_check.sh"), "--cpu"], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["ok"] and summary["device"] == "cpu", summary
+    for stage in ("gcmae", "mlp", "vla"):
+        result = json.loads((tmp_path / f"{stage}.json").read_text())
+        assert (result["steps"], result["precision"], result["peak_gpu_mem_gib"]) == (2, "bf16-mixed", None), result
+        assert result["samples_per_s"] > 0 and summary[f"{stage}_samples_per_s"] == pytest.approx(result["samples_per_s"], abs=1e-3)
+    assert (tmp_path / "data" / "button-press.zarr").is_dir()
+    assert (tmp_path / "runs/gcmae/gpu-check/checkpoints/encoder.pt").is_file()

@@ -83,6 +83,7 @@ CATALOGUE = [  # (id, argv, exit code, phrase of the last stderr line)
     # fit: GC-MAE pretraining
     ("gcmae-mask-ratio-above-one", [*GCMAE, "--model.init_args.mask_ratio", "1.5"], 2, "mask_ratio"),
     ("gcmae-frame-gap-past-episodes", [*GCMAE, "--data.init_args.frame_gap", "100000"], 2, "frame_gap"),
+    ("gcmae-zero-reference-steps", [*GCMAE, "--model.init_args.reference_steps", "0"], 2, "reference_steps must be >= 1, got 0"),
     # eval
     ("eval-missing-ckpt", [*EVAL, "--ckpt", "{tmp}/none.ckpt"], 2, "none.ckpt"),
     ("eval-text-ckpt", [*EVAL, "--ckpt", "{text}"], 2, "text.ckpt"),

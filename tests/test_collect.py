@@ -189,6 +189,7 @@ def test_rejections_and_retry_limit(tmp_path, capsys):
     assert store.status == "short" and store.num_episodes == 0 and store.attrs["attempts"] == 4
 
 
+@pytest.mark.slow  # spawned collection workers
 def test_two_workers_write_one_store_each(tmp_path):
     config = CollectConfig(tasks=("reach", "button-press"), episodes=1, out=str(tmp_path), num_points=64, rgb=False, workers=2)
     events = []
@@ -224,6 +225,7 @@ def _kill_mid_write(command: list[str], path: Path, episodes: int) -> bool:
     return mid_write
 
 
+@pytest.mark.slow  # a subprocess killed mid-write; in-process: test_uncommitted_tail_is_invisible_then_truncated
 def test_sigkill_mid_write_then_rerun_gives_exactly_n_whole_episodes(small_store, tmp_path):
     out, episodes = tmp_path / "out", 5
     # With images an episode's write takes long enough to be caught in the act.

@@ -226,6 +226,7 @@ def test_export_ply_round_trip(rgb_store, tmp_path):
         export_ply(np.zeros((4, 2)), tmp_path / "bad.ply")
 
 
+@pytest.mark.slow  # a Jupyter kernel
 def test_notebook_runs_on_a_store(rgb_store_dir, tmp_path):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

@@ -23,6 +23,7 @@ TINY = [
     "--model.init_args.encoder.init_args.num_groups=16",
     "--model.init_args.encoder.init_args.group_size=8",
     "--model.init_args.decoder_depth=1",
+    "--model.init_args.reference_steps=10",
     "--data.init_args.num_points=64",
     "--data.init_args.tasks=reach",
     "--data.init_args.batch_size=8",
@@ -35,11 +36,18 @@ TINY = [
 
 def tiny_module(**kwargs) -> GCMAE:
     encoder = LiftedPointEncoder(depth=1, num_groups=16, group_size=8)
-    return GCMAE(encoder=encoder, decoder_depth=1, **kwargs)
+    return GCMAE(encoder=encoder, decoder_depth=1, **{"reference_steps": 10, **kwargs})
 
 
 def datamodule(store_dir, **kwargs) -> GeometryDataModule:
     return GeometryDataModule(str(store_dir), "reach", **{"batch_size": 8, "num_points": 64, "val_episodes": 0.34, **kwargs})
+
+
+def fit(*args: str) -> None:
+    """``lift3dvla fit ...`` in this process (the console script's ``main``)."""
+    from lift3dvla.cli import main
+
+    assert main(["fit", *args]) == 0
 
 
 def run_cli(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -49,6 +57,24 @@ def run_cli(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Comple
     return result
 
 
+def test_a_few_steps_on_one_batch_halve_its_loss(small_store_dir):
+    torch.manual_seed(0)
+    dm = datamodule(small_store_dir)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    model = tiny_module().model
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):  # the same mask every step: the batch is to be memorised
+        out = model(batch["point_cloud"], batch["next_point_cloud"], batch["camera_to_world"], torch.Generator().manual_seed(1))
+        optimizer.zero_grad()
+        out.loss.backward()
+        optimizer.step()
+        losses.append(out.loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+@pytest.mark.slow
 def test_a_few_hundred_steps_lower_the_validation_loss(small_store_dir, tmp_path):
     torch.manual_seed(0)
     module = tiny_module(lr=2e-3, warmup_fraction=0.05)
@@ -68,19 +94,22 @@ def test_clouds_smaller_than_the_tokenizer_fail_before_training(small_store_dir,
         trainer.fit(module, datamodule=datamodule(small_store_dir))
 
 
-def test_cli_fit_resume_export_and_views(small_store_dir, tmp_path):
+def test_cli_fit_resume_export_and_views(small_store_dir, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     config = str(ROOT / "configs/gcmae/cpu.yaml")
     common = ["-c", config, f"--data.init_args.data_dir={small_store_dir}", *TINY,
               "--trainer.val_check_interval=3", "--trainer.check_val_every_n_epoch=null"]
-    run_cli("fit", *common, "--trainer.max_steps=6", cwd=tmp_path)
+    fit(*common, "--trainer.max_steps=6")
     run_dir = tmp_path / "runs/gcmae-cpu/version_0"
     last = run_dir / "checkpoints/last.ckpt"
     first = torch.load(last, weights_only=False)
     assert first["global_step"] == 6 and first["optimizer_states"][0]["state"]
 
-    # Resume after a "kill": the step counter and optimiser state carry on.
-    run_cli("fit", *common, "--trainer.max_steps=12", "--ckpt_path=last", cwd=tmp_path)
-    resumed = sorted((tmp_path / "runs/gcmae-cpu").glob("version_*/checkpoints/last.ckpt"))[-1]
+    # Resume after a "kill", the same command plus --ckpt_path last: the same run goes on (no version_1),
+    # its step counter and optimiser state carry on.
+    fit(*common, "--trainer.max_steps=12", "--ckpt_path=last")
+    assert sorted(p.name for p in (tmp_path / "runs/gcmae-cpu").iterdir()) == ["version_0"]
+    resumed = last
     second = torch.load(resumed, weights_only=False)
     assert second["global_step"] == 12
     step_a = first["optimizer_states"][0]["state"][0]["step"]
@@ -108,6 +137,7 @@ def test_cli_fit_resume_export_and_views(small_store_dir, tmp_path):
     assert any(t.startswith("views/point_cloud") for t in events.Tags()["tensors"])
 
 
+@pytest.mark.slow  # two processes; DDP is Lightning's own strategy, the preset only names it (test_presets)
 def test_ddp_two_cpu_processes_end_with_identical_weights(small_store_dir, tmp_path):
     probe = tmp_path / "probe"
     run_cli(

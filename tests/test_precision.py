@@ -285,7 +285,7 @@ def assert_float32_weights(module) -> None:
 
 
 def test_gcmae_fits_in_bf16(small_store_dir, tmp_path):
-    module = GCMAE(encoder=encoder(), decoder_depth=1, decoder_heads=4, reference_batches=1)
+    module = GCMAE(encoder=encoder(), decoder_depth=1, decoder_heads=4, reference_batches=1, reference_steps=10)
     datamodule = GeometryDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, val_episodes=0.34)
     trainer = bf16_trainer(tmp_path, 3)
     trainer.fit(module, datamodule=datamodule)

@@ -122,7 +122,7 @@ def test_load_encoder_reads_exports_and_policy_checkpoints_without_running_code(
 
 
 def test_feature_probe_callback_logs_r2_each_validation(small_store_dir, small_store, tmp_path):
-    module = GCMAE(encoder=tiny_encoder(), decoder_depth=1, reference_batches=1)
+    module = GCMAE(encoder=tiny_encoder(), decoder_depth=1, reference_batches=1, reference_steps=10)
     dm = GeometryDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, val_episodes=0.34, frame_gap=4)
     probe = FeatureProbe(targets=["hand"], stride=4)
     trainer = Trainer(accelerator="cpu", max_steps=2, limit_val_batches=1, val_check_interval=2, logger=False,
@@ -139,7 +139,7 @@ def test_feature_probe_callback_logs_r2_each_validation(small_store_dir, small_s
 
 def test_feature_probe_is_off_with_a_warning_on_stores_without_env_state(small_store, tmp_path):
     store_without_env_state(small_store, tmp_path)
-    module = GCMAE(encoder=tiny_encoder(), decoder_depth=1, reference_batches=1)
+    module = GCMAE(encoder=tiny_encoder(), decoder_depth=1, reference_batches=1, reference_steps=10)
     dm = GeometryDataModule(str(tmp_path), "reach", batch_size=8, num_points=64, val_episodes=0.0, frame_gap=4)
     trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                       enable_model_summary=False, callbacks=[FeatureProbe()], default_root_dir=tmp_path)

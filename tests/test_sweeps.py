@@ -3,6 +3,7 @@ failed and pruned trials, two workers on one grid, the report and the ablations 
 
 from __future__ import annotations
 
+import contextlib
 import getpass
 import os
 import re
@@ -12,7 +13,9 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import traceback
 from pathlib import Path
 
 import optuna
@@ -31,7 +34,8 @@ SWEEP_FILES = sorted((ROOT / "sweeps").glob("*.yaml"))
 # Tiny stages on the small reach store (64-point clouds): a few GC-MAE steps, one policy epoch with a
 # 5-step rollout, a 1-episode evaluation. Real subprocesses of the real CLI, only small.
 TINY_PRETRAIN = {
-    "model": {"init_args": {"encoder": {"init_args": {"depth": 1, "num_groups": 16, "group_size": 8}}, "decoder_depth": 1}},
+    "model": {"init_args": {"encoder": {"init_args": {"depth": 1, "num_groups": 16, "group_size": 8}}, "decoder_depth": 1,
+                             "reference_steps": 10}},
     "data": {"init_args": {"num_points": 64, "tasks": "reach", "batch_size": 8, "num_workers": 0, "val_episodes": 0.34}},
     "trainer": {"max_steps": 2, "val_check_interval": 2, "check_val_every_n_epoch": None, "limit_val_batches": 1,
                 "log_every_n_steps": 1, "enable_progress_bar": False, "enable_model_summary": False},
@@ -90,6 +94,32 @@ def trials_of(study: str, url: str) -> list[optuna.trial.FrozenTrial]:
 
 def cells(trials) -> list[str]:
     return [t.user_attrs["cell"] for t in trials]
+
+
+@pytest.fixture
+def stages_in_process(monkeypatch):
+    """Each stage as ``lift3dvla.cli.main(args)`` in this process instead of a subprocess: the runner's
+    commands, logs, exit codes and storage hand-over, without an interpreter start per stage (the real
+    subprocesses, kills included: the ``slow`` tests)."""
+    from lift3dvla.cli import main as cli_main
+    from lift3dvla.sweeps import stages
+
+    def run_stage(stage: str, args: list[str], log: Path, storage: str) -> None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        monkeypatch.setenv(stages.STORAGE_ENV, storage)  # as the subprocess's environment holds it
+        with open(log, "w") as out, contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+            print("$ lift3dvla " + " ".join(args), flush=True)
+            try:
+                code = cli_main(list(args))
+            except SystemExit as exit:
+                code = exit.code if isinstance(exit.code, int) else 1
+            except Exception:  # what ends the subprocess: its traceback, then status 1
+                traceback.print_exc(file=out)
+                code = 1
+        if code != 0:
+            raise stages.StageFailed(stage, code, log)
+
+    monkeypatch.setattr(stages, "run_stage", run_stage)
 
 
 # --- sweep files -------------------------------------------------------------------------------
@@ -273,20 +303,22 @@ def test_every_sweep_file_preflights_or_names_its_missing_input(path, capsys, mo
 # --- the runner ----------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def e2e(small_store_dir, tmp_path_factory):
-    """A two-point grid through pretrain -> finetune -> evaluate in a real SQLite storage."""
-    tmp = tmp_path_factory.mktemp("e2e")
-    path = tiny_sweep(tmp, small_store_dir, "e2e", stages=["pretrain", "finetune", "evaluate"],
+def e2e_sweep(tmp: Path, store_dir: Path) -> Path:
+    """A two-point grid through pretrain -> finetune -> evaluate."""
+    return tiny_sweep(tmp, store_dir, "e2e", stages=["pretrain", "finetune", "evaluate"],
                       objective={"metric": "rollout/success_mean", "direction": "maximize"},
                       pruner={"class": "NopPruner"}, paper={0.5: 80.0, 0.75: 85.0}, plot="curve")
-    start = time.time()
-    out = finish(sweep_cli(str(path), "--workers", "2", cwd=tmp))  # both points at once
-    return {"tmp": tmp, "out": out, "url": f"sqlite:///{tmp / 'runs/sweeps/optuna.db'}", "study": "e2e-cpu",
-            "seconds": time.time() - start}
 
 
-def test_two_point_grid_runs_end_to_end_and_reports_both_points(e2e, capsys):
+@pytest.fixture(scope="module")
+def e2e(small_store_dir, tmp_path_factory):
+    """The two-point grid in a real SQLite storage, both points at once in stage subprocesses."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    out = finish(sweep_cli(str(e2e_sweep(tmp, small_store_dir)), "--workers", "2", cwd=tmp))
+    return {"tmp": tmp, "out": out, "url": f"sqlite:///{tmp / 'runs/sweeps/optuna.db'}", "study": "e2e-cpu"}
+
+
+def _check_e2e(e2e: dict, capsys) -> None:
     trials = trials_of(e2e["study"], e2e["url"])
     assert [t.state for t in trials] == [TrialState.COMPLETE] * 2, [t.user_attrs.get("error") for t in trials]
     assert sorted(t.params["mask_ratio"] for t in trials) == [0.5, 0.75]
@@ -302,9 +334,21 @@ def test_two_point_grid_runs_end_to_end_and_reports_both_points(e2e, capsys):
     printed = capsys.readouterr().out
     assert "0.5 " in printed and "0.75" in printed and "85.0" in printed
     rows = out_csv.read_text().splitlines()
-    assert rows[0].startswith("sweep,point,params,n_seeds,mean,std,paper") and len(rows) == 3
+    assert rows[0].startswith("sweep,point,params,n_seeds,mean,std,ci_low,ci_high,paper") and len(rows) == 3
 
 
+def test_a_grid_runs_its_stages_and_reports_both_points(small_store_dir, tmp_path, capsys, monkeypatch, stages_in_process):
+    monkeypatch.chdir(tmp_path)
+    assert sweep_main([str(e2e_sweep(tmp_path, small_store_dir))]) == 0
+    _check_e2e({"tmp": tmp_path, "url": f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}", "study": "e2e-cpu"}, capsys)
+
+
+@pytest.mark.slow
+def test_two_point_grid_runs_end_to_end_in_subprocesses_and_reports_both_points(e2e, capsys):
+    _check_e2e(e2e, capsys)
+
+
+@pytest.mark.slow  # the in-process stand-in: test_a_trial_failed_as_stale_says_so
 def test_a_killed_sweep_resumes_without_rerunning_finished_points(small_store_dir, tmp_path):
     path = tiny_sweep(tmp_path, small_store_dir, "killed")
     url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
@@ -333,24 +377,27 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_points(small_store_di
     assert "nothing to do" in finish(sweep_cli(str(path), cwd=tmp_path))
 
 
-def test_points_run_now_and_a_later_run_fills_in_the_rest(small_store_dir, tmp_path):
+def test_points_run_now_and_a_later_run_fills_in_the_rest(small_store_dir, tmp_path, monkeypatch, stages_in_process):
+    monkeypatch.chdir(tmp_path)
     path = tiny_sweep(tmp_path, small_store_dir, "picked")
     url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
     budget = ["--set", "pretrain.data.init_args.batch_size=4", "--study", "picked-batch4"]
-    finish(sweep_cli(str(path), *budget, "--points", "0.75", cwd=tmp_path))
+    assert sweep_main([str(path), *budget, "--points", "0.75"]) == 0
     (only,) = trials_of("picked-batch4", url)
     assert only.params["mask_ratio"] == 0.75 and only.state == TrialState.COMPLETE
     assert "--data.init_args.batch_size=4" in only.user_attrs["config"]["pretrain"]
-    finish(sweep_cli(str(path), *budget, cwd=tmp_path))
+    assert sweep_main([str(path), *budget]) == 0
     trials = trials_of("picked-batch4", url)
     assert [t.params["mask_ratio"] for t in trials] == [0.75, 0.5] and trials[0].datetime_complete == only.datetime_complete
 
 
-def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path):
+def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path, capsys, monkeypatch, stages_in_process):
     # mask_ratio 1.0 parses (a float) but GC-MAE refuses it when the trial builds the model; the
     # pre-flight builds only the first point (0.5), so the second point's trial is the one that fails.
+    monkeypatch.chdir(tmp_path)
     space = {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 1.0, 0.75]}}
-    out = finish(sweep_cli(str(tiny_sweep(tmp_path, small_store_dir, "failing", space=space)), cwd=tmp_path), code=1)
+    assert sweep_main([str(tiny_sweep(tmp_path, small_store_dir, "failing", space=space))]) == 1
+    out = capsys.readouterr().out
     done, failed, after = trials_of("failing-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
     assert failed.state == TrialState.FAIL and "mask_ratio must be in (0, 1)" in failed.user_attrs["error"]
     assert "pretrain exited with status 2" in failed.user_attrs["error"]  # 2: a setting refused (lift3dvla fit)
@@ -409,13 +456,14 @@ def test_a_trial_failed_as_stale_says_so(small_store_dir, tmp_path, capsys, monk
     assert "trial 0 was left running by a sweep that stopped" in out and "this run: 2 completed, 0 pruned, 0 failed" in out
 
 
-def test_a_pruned_trial_is_recorded_as_pruned(small_store_dir, tmp_path):
+def test_a_pruned_trial_is_recorded_as_pruned(small_store_dir, tmp_path, monkeypatch, stages_in_process):
     # No rollout success reaches 2.0: ThresholdPruner prunes at the first report, inside the fit.
     space = {"lr": {"stage": "finetune", "key": "model.init_args.lr", "values": [1e-3]}}
     path = tiny_sweep(tmp_path, small_store_dir, "pruned", stages=["finetune"], space=space,
                       objective={"metric": "rollout/success_mean", "direction": "maximize"},
                       pruner={"class": "ThresholdPruner", "lower": 2.0})
-    finish(sweep_cli(str(path), cwd=tmp_path))
+    monkeypatch.chdir(tmp_path)
+    assert sweep_main([str(path)]) == 0
     (trial,) = trials_of("pruned-cpu", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
     assert trial.state == TrialState.PRUNED and trial.user_attrs["pruned_at_epoch"] == 0
     assert list(trial.intermediate_values) == [0]
@@ -431,6 +479,26 @@ def _two_workers_split_the_grid(store_dir: Path, tmp: Path, url: str) -> None:
     assert len({t.user_attrs["run"] for t in trials}) == 2, outs  # both workers took a share
 
 
+def test_two_worker_threads_split_a_grid(small_store_dir, tmp_path, capsys, monkeypatch):
+    """The claim lock in one process (``--workers 2``); worker processes on SQLite and PostgreSQL: slow."""
+    monkeypatch.chdir(tmp_path)
+    ran = []
+
+    def slow_pass(sweep, point, seed, *, metrics, **_):
+        ran.append(threading.current_thread().name)
+        time.sleep(1.0)  # both workers are busy at once, so each must claim a different cell
+        _passes(sweep, point, seed, metrics=metrics)
+
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages", slow_pass)
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    argv = [str(tiny_sweep(tmp_path, small_store_dir, "shared")), "--storage", url, "--workers", "2", "--heartbeat", "1"]
+    assert sweep_main(argv) == 0
+    trials = trials_of("shared-cpu", url)
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2 and sorted(cells(trials)) == sorted(set(cells(trials)))
+    assert len(set(ran)) == 2, ran  # both threads took a share
+
+
+@pytest.mark.slow
 def test_two_worker_processes_split_a_grid_on_sqlite(small_store_dir, tmp_path):
     _two_workers_split_the_grid(small_store_dir, tmp_path, f"sqlite:///{tmp_path / 'shared.db'}")
 
@@ -475,6 +543,7 @@ def postgres_url():
     shutil.rmtree(data, ignore_errors=True)
 
 
+@pytest.mark.slow
 def test_two_worker_processes_split_a_grid_on_postgresql(small_store_dir, tmp_path, postgres_url):
     _two_workers_split_the_grid(small_store_dir, tmp_path, postgres_url)
 
@@ -498,6 +567,7 @@ def _drawn_study(url: str, name: str, plot: str, labels: list[str], paper: dict)
                 user_attrs={"point": label, "seed": seed, "log_dir": "/nonexistent"}))
 
 
+@pytest.mark.slow
 def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
     import nbformat
     from nbclient import NotebookClient
@@ -519,3 +589,71 @@ def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
             os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
     written = sorted(p.name for p in figures.glob("*.png"))
     assert {"e2e-cpu.png", "e2e-cpu_curves.png", "bars.png", "table.png"} <= set(written), written
+
+
+# --- the report's intervals and ordering statements ------------------------------------------------
+
+
+def _measured_study(values: dict[str, list[float]], paper: dict, direction: str = "maximize") -> optuna.Study:
+    """An in-memory study as the runner leaves it: one trial per (point, seed) with the given values."""
+    study = optuna.create_study(study_name="measured", direction=direction)
+    study.set_user_attr("paper", paper)
+    study.set_user_attr("definition", {"metric": "rollout/success_mean", "space": []})
+    labels = list(values)
+    distributions = {"point": optuna.distributions.CategoricalDistribution(labels),
+                     "seed": optuna.distributions.CategoricalDistribution(list(range(10)))}
+    for label, seeds in values.items():
+        for seed, value in enumerate(seeds):
+            study.add_trial(optuna.trial.create_trial(params={"point": label, "seed": seed}, distributions=distributions,
+                                                      value=value, user_attrs={"point": label, "seed": seed}))
+    return study
+
+
+def test_each_point_gets_the_t_interval_of_its_seeds():
+    from lift3dvla.sweeps.report import summarize
+
+    rows = {r["point"]: r for r in summarize(_measured_study({"a": [1.0, 2.0, 3.0], "b": [5.0]}, {}))}
+    half = 4.302652729911275 / 3 ** 0.5  # Student's t, 2 degrees of freedom, 97.5%; std 1 over sqrt(3)
+    assert rows["a"]["ci_low"] == pytest.approx(2.0 - half) and rows["a"]["ci_high"] == pytest.approx(2.0 + half)
+    assert rows["b"]["n_seeds"] == 1 and rows["b"]["ci_low"] == rows["b"]["ci_high"] == ""
+
+
+@pytest.mark.parametrize("ours,expect", [
+    ({"1x1": [0.50, 0.52, 0.51], "4x4": [0.80, 0.82, 0.81]}, ["our best point: 4x4", "4x4 (0.810 [", "is our best too",
+                                                              "4x4 above 1x1 (paper: 87.7 vs 82.5): holds"]),
+    ({"1x1": [0.80, 0.82, 0.81], "4x4": [0.50, 0.52, 0.51]}, ["our best point: 1x1", "is below our best 1x1",
+                                                              "does not hold", "4x4 above 1x1 (paper: 87.7 vs 82.5): reversed"]),
+    ({"1x1": [0.40, 0.90, 0.60], "4x4": [0.50, 0.95, 0.62]}, ["our best point: 4x4", "4x4 above 1x1 (paper: 87.7 vs 82.5): not resolved"]),
+    ({"1x1": [0.80, 0.82, 0.81], "4x4": [0.40, 0.95, 0.50]}, ["within the interval of our best 1x1", "not resolved against the paper"]),
+])
+def test_ordering_statements_say_whether_the_papers_ordering_holds(ours, expect):
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    text = "\n".join(ordering_statements(summarize(_measured_study(ours, {"1x1": 82.5, "4x4": 87.7}))))
+    for phrase in expect:
+        assert phrase in text, text
+
+
+def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    losses = {"0.2": [0.10, 0.11, 0.12], "0.6": [0.01, 0.02, 0.015], "0.9": [0.05, 0.06, 0.055]}
+    text = "\n".join(ordering_statements(summarize(_measured_study(losses, {"0.6": "best"}, "minimize")), "minimize"))
+    assert "our best point: 0.6" in text and "is our best too" in text, text
+    one_seed = "\n".join(ordering_statements(summarize(_measured_study({"0.2": [0.3], "0.6": [0.2]}, {"0.6": "best"}))))
+    assert "one seed, no interval" in one_seed and "not resolved against the paper" in one_seed, one_seed
+    assert ordering_statements([]) == ["no point has a completed trial yet"]
+
+
+def test_sweep_report_prints_the_intervals_and_the_statements(tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = optuna.create_study(study_name="layers", storage=url, direction="maximize")
+    for trial in _measured_study({"1x1": [0.5, 0.52, 0.51], "4x4": [0.8, 0.82, 0.81]}, {"1x1": 82.5, "4x4": 87.7}).trials:
+        study.add_trial(trial)
+    study.set_user_attr("paper", {"1x1": 82.5, "4x4": 87.7})
+    out_csv = tmp_path / "layers.csv"
+    assert report_main(["layers", "--storage", url, "--out", str(out_csv)]) == 0
+    printed = capsys.readouterr().out
+    assert "ci_low" in printed and "- 4x4 above 1x1 (paper: 87.7 vs 82.5): holds" in printed, printed
+    header = out_csv.read_text().splitlines()[0]
+    assert header.startswith("sweep,point,params,n_seeds,mean,std,ci_low,ci_high,paper")

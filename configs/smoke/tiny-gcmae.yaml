@@ -63,6 +63,7 @@ model:
         num_groups: 16
         group_size: 8
     decoder_depth: 1
+    reference_steps: 10  # the trivial reference's fit: 300 Adam steps in the presets
 data:
   init_args:
     batch_size: 2

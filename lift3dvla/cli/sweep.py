@@ -167,7 +167,7 @@ def _example_point(sweep):
 
 
 def report_main(argv: list[str]) -> int:
-    from lift3dvla.sweeps.report import format_table, load_study, summarize, write_csv
+    from lift3dvla.sweeps.report import format_table, load_study, ordering_statements, summarize, write_csv
     from lift3dvla.sweeps.storage import default_storage
 
     parser = OneLineArgumentParser(prog="lift3dvla sweep-report",
@@ -177,12 +177,15 @@ def report_main(argv: list[str]) -> int:
     parser.add_argument("--out", default=None, help="write the rows as CSV here")
     args = parser.parse_args(argv)
     try:
-        rows = summarize(load_study(args.study, args.storage))
+        study = load_study(args.study, args.storage)
     except SweepError as error:
         print(f"lift3dvla sweep-report: {error}", file=sys.stderr)
         return 2
-    print(f"study {args.study} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success)")
+    rows = summarize(study)
+    print(f"study {args.study} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success; "
+          "ci: 95% t interval over seeds)")
     print(format_table(rows))
+    print("\n".join(f"- {line}" for line in ordering_statements(rows, study.direction.name.lower())))
     if args.out:
         write_csv(rows, args.out)
         print(f"wrote {args.out}")

@@ -85,13 +85,17 @@ def _standardize(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
     return [(x - mean) / std for x in (train, *others)]
 
 
-def _ridge(x: np.ndarray, y: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
-    """Weights and intercept of ridge regression on standardised x (penalty alpha * n * |w|^2)."""
+def _ridge(x: np.ndarray, y: np.ndarray, alphas: tuple[float, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Weights and intercept of ridge regression on standardised x (penalty alpha * n * |w|^2), one
+    pair per alpha; the Gram matrix is formed once for all of them."""
     x_mean, y_mean = x.mean(0), y.mean(0)
     xc = x - x_mean
-    gram = xc.T @ xc + alpha * len(x) * np.eye(x.shape[1])
-    weights = np.linalg.solve(gram, xc.T @ (y - y_mean))
-    return weights, y_mean - x_mean @ weights
+    gram, moment = xc.T @ xc, xc.T @ (y - y_mean)
+    fits = []
+    for alpha in alphas:
+        weights = np.linalg.solve(gram + alpha * len(x) * np.eye(x.shape[1]), moment)
+        fits.append((weights, y_mean - x_mean @ weights))
+    return fits
 
 
 def r2_score(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
@@ -124,12 +128,11 @@ def ridge_probe(
     alpha = alphas[0]
     if 0 < inner_val.sum() < len(groups):
         scores = []
-        for a in alphas:
-            w, b = _ridge(x_train[~inner_val], y_train[~inner_val], a)
+        for w, b in _ridge(x_train[~inner_val], y_train[~inner_val], alphas):
             r2 = r2_score(y_train[inner_val], x_train[inner_val] @ w + b)
             scores.append(np.nanmean(r2) if np.isfinite(r2).any() else -np.inf)
         alpha = alphas[int(np.argmax(scores))]
-    weights, bias = _ridge(x_train, y_train, alpha)
+    ((weights, bias),) = _ridge(x_train, y_train, (alpha,))
     return r2_score(y_test, x_test @ weights + bias), alpha
 
 

@@ -7,6 +7,7 @@ import contextlib
 import io
 import sys
 import warnings
+from pathlib import Path
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
@@ -54,9 +55,33 @@ class CheckedLightningCLI(LightningCLI):
 
         subcommand = self.config.get("subcommand")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
-        if ckpt_path and ckpt_path not in ("last", "best", "hpc") and not str(ckpt_path).startswith("registry"):
+        if ckpt_path == "last":
+            resume_logger_version(self.config[subcommand])
+        elif ckpt_path and ckpt_path not in ("best", "hpc") and not str(ckpt_path).startswith("registry"):
             read_weights_file(ckpt_path, "checkpoint --ckpt_path")
         super()._parse_ckpt_path()
+
+
+VERSIONED_LOGGERS = ("lightning.pytorch.loggers.TensorBoardLogger", "lightning.pytorch.loggers.CSVLogger")
+
+
+def resume_logger_version(config) -> None:
+    """``--ckpt_path last`` with a logger that numbers its runs (``version: null``): pin the version to
+    the newest ``version_<n>`` that holds a ``checkpoints/last.ckpt``, so the rerun of the same command
+    resumes that run and logs into it. Lightning looks for ``last.ckpt`` in the new run's own (empty)
+    ``version_<n+1>`` and starts from scratch, with only a warning."""
+    logger = config.get("trainer", {}).get("logger")
+    init = getattr(logger, "init_args", None)
+    if getattr(logger, "class_path", None) not in VERSIONED_LOGGERS or init is None or init.get("version") is not None:
+        return
+    name = init.get("name")
+    root = Path(init.get("save_dir") or ".") / ("" if name is None else name)  # the logger's own default is lightning_logs
+    runs = [(int(d.name.removeprefix("version_")), d) for d in root.glob("version_*")
+            if d.name.removeprefix("version_").isdigit() and (d / "checkpoints/last.ckpt").is_file()]
+    if runs:
+        number, run_dir = max(runs)
+        init["version"] = number
+        print(f"lift3dvla: --ckpt_path last resumes {run_dir} (its checkpoints/last.ckpt)", file=sys.stderr)
 
 
 def run_lightning_cli(args: list[str], cli_class: type[LightningCLI] | None = None, **kwargs) -> LightningCLI:

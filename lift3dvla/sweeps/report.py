@@ -1,10 +1,12 @@
-"""A finished (or running) sweep as one row per grid point: mean and std of the objective across
-seeds, beside the paper's number for that point (from the sweep file's ``paper`` mapping, in %)."""
+"""A finished (or running) sweep as one row per grid point: mean, std and 95% interval of the objective
+across seeds, beside the paper's number for that point (from the sweep file's ``paper`` mapping, in
+%); and whether the paper's ordering of the points holds, stated from those intervals."""
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import statistics
 from pathlib import Path
 
@@ -13,7 +15,18 @@ from optuna.trial import TrialState
 
 from lift3dvla.sweeps.spec import Param, SweepError, grid_params, point_label
 
-COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "paper", "pruned", "failed", "metric")
+COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric")
+
+
+def seed_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """Student's t interval of the mean over seeds (None below two seeds): with three seeds its
+    half-width is 2.48 standard deviations, so few seeds rank few points."""
+    if len(values) < 2:
+        return None
+    from scipy.stats import t
+
+    mean, half = statistics.fmean(values), t.ppf(0.5 + level / 2, len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
+    return mean - half, mean + half
 
 
 def load_study(name: str, storage: str) -> optuna.Study:
@@ -43,14 +56,69 @@ def summarize(study: optuna.Study) -> list[dict]:
     rows = []
     for label in order:
         values = [t.value for t in trials[label] if t.state == TrialState.COMPLETE]
+        interval = seed_interval(values)
         rows.append({
             "sweep": study.study_name, "point": label, "params": json.dumps(params[label], sort_keys=True),
             "n_seeds": len(values), "mean": statistics.fmean(values) if values else "",
             "std": statistics.stdev(values) if len(values) > 1 else (0.0 if values else ""),
+            "ci_low": interval[0] if interval else "", "ci_high": interval[1] if interval else "",
             "paper": paper.get(label, ""), "pruned": sum(t.state == TrialState.PRUNED for t in trials[label]),
             "failed": sum(t.state == TrialState.FAIL for t in trials[label]), "metric": definition.get("metric", ""),
         })
     return rows
+
+
+def _point(row: dict) -> str:
+    interval = f" [{row['ci_low']:.3f}, {row['ci_high']:.3f}]" if row["ci_low"] != "" else " (one seed, no interval)"
+    return f"{row['point']} ({row['mean']:.3f}{interval})"
+
+
+def _compare(better: dict, worse: dict, maximize: bool) -> str:
+    """Whether ``better`` beats ``worse`` by more than their intervals (they do not overlap): "holds",
+    "reversed" or "not resolved"."""
+    if better["ci_low"] == "" or worse["ci_low"] == "":
+        return "not resolved"
+    above = lambda a, b: a["ci_low"] > b["ci_high"] if maximize else a["ci_high"] < b["ci_low"]  # noqa: E731
+    return "holds" if above(better, worse) else "reversed" if above(worse, better) else "not resolved"
+
+
+def ordering_statements(rows: list[dict], direction: str = "maximize") -> list[str]:
+    """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals:
+    the paper's best point against ours, and the paper's best against its worst (where it gives
+    numbers). The paper's numbers are success rates: higher is better whatever our objective's
+    direction. A point whose paper entry is text ("best") is its best point."""
+    measured = [r for r in rows if r["n_seeds"]]
+    if not measured:
+        return ["no point has a completed trial yet"]
+    maximize = direction == "maximize"
+    ours = max(measured, key=lambda r: r["mean"] if maximize else -r["mean"])
+    papers = {r["point"]: r["paper"] for r in measured if r["paper"] != ""}
+    numeric = {k: float(v) for k, v in papers.items() if isinstance(v, (int, float)) or str(v).replace(".", "", 1).isdigit()}
+    named = [k for k, v in papers.items() if k not in numeric]
+    by_label = {r["point"]: r for r in measured}
+    statements = [f"our best point: {_point(ours)}"]
+    paper_best = named[0] if named else (max(numeric, key=numeric.get) if numeric else None)
+    if paper_best is None:
+        return statements + ["the paper gives no number for a measured point: no ordering to check"]
+    best = by_label[paper_best]
+    if best is ours:
+        statements.append(f"the paper's best point {_point(best)} is our best too")
+    elif _compare(ours, best, maximize) == "holds":  # ours has the best mean: never "reversed"
+        statements.append(f"the paper's best point {_point(best)} is below our best {_point(ours)} by more than "
+                          "the intervals: the paper's ordering does not hold")
+    else:
+        statements.append(f"the paper's best point {_point(best)} is within the interval of our best {_point(ours)}: "
+                          "not resolved against the paper")
+    if len(numeric) >= 2:
+        worst = min(numeric, key=numeric.get)
+        verdict = _compare(best, by_label[worst], maximize)
+        gap = f"{paper_best} above {worst} (paper: {numeric[paper_best]:g} vs {numeric[worst]:g})"
+        statements.append({
+            "holds": f"{gap}: holds, by more than the intervals ({_point(best)} vs {_point(by_label[worst])})",
+            "not resolved": f"{gap}: not resolved, the intervals overlap ({_point(best)} vs {_point(by_label[worst])})",
+            "reversed": f"{gap}: reversed, {worst} is above by more than the intervals ({_point(best)} vs {_point(by_label[worst])})",
+        }[verdict])
+    return statements
 
 
 def write_csv(rows: list[dict], path: str | Path) -> None:
@@ -63,9 +131,9 @@ def write_csv(rows: list[dict], path: str | Path) -> None:
 
 def format_table(rows: list[dict]) -> str:
     def cell(column: str, v) -> str:
-        return f"{v:.3f}" if isinstance(v, float) and column in ("mean", "std") else str(v)
+        return f"{v:.3f}" if isinstance(v, float) and column in ("mean", "std", "ci_low", "ci_high") else str(v)
 
-    shown = ("point", "n_seeds", "mean", "std", "paper", "pruned", "failed")
+    shown = ("point", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed")
     table = [shown] + [tuple(cell(c, r[c]) for c in shown) for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(shown))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in table)

@@ -21,9 +21,10 @@ class GCMAE(LightningModule):
         mask_ratio, mask_type, decoder_depth, decoder_heads, objective, dynamic_weight, dynamic_residual,
             decoder_positions: see GCMAEModel.
         lr, weight_decay, betas, warmup_fraction: AdamW with cosine decay after linear warm-up.
-        reference_batches: training batches the static reference shape is fitted on at the start of
-            fitting (``GCMAEModel.reference_shape``); validation logs ``val/static_reference`` and
-            ``val/dynamic_copy_reference``, the scores of the two trivial predictors, on its own batches.
+        reference_batches, reference_steps: training batches the static reference shape is fitted on at
+            the start of fitting, and its Adam steps (``GCMAEModel.reference_shape``); validation logs
+            ``val/static_reference`` and ``val/dynamic_copy_reference``, the scores of the two trivial
+            predictors, on its own batches.
     """
 
     def __init__(
@@ -42,10 +43,12 @@ class GCMAE(LightningModule):
         betas: tuple[float, float] = (0.9, 0.999),
         warmup_fraction: float = 0.1,
         reference_batches: int = 4,
+        reference_steps: int = 300,
     ) -> None:
         super().__init__()
-        if reference_batches < 1:
-            raise ValueError(f"reference_batches must be >= 1, got {reference_batches}")
+        for name, value in (("reference_batches", reference_batches), ("reference_steps", reference_steps)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
         self.save_hyperparameters()
         encoder = encoder if encoder is not None else LiftedPointEncoder()
         self.model = GCMAEModel(
@@ -75,7 +78,7 @@ class GCMAE(LightningModule):
             for _, batch in zip(range(self.hparams.reference_batches), self.trainer.train_dataloader):
                 points, next_points = batch["point_cloud"].to(self.device), batch["next_point_cloud"].to(self.device)
                 groups.append(self.model.group(points, next_points).neighborhoods.flatten(0, 1))
-            self.model.reference_shape.copy_(fit_reference_shape(torch.cat(groups)))
+            self.model.reference_shape.copy_(fit_reference_shape(torch.cat(groups), steps=self.hparams.reference_steps))
 
     def forward(self, batch: dict) -> GCMAEOutput:
         return self.model(batch["point_cloud"], batch["next_point_cloud"], batch.get("camera_to_world"))

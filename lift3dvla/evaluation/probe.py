@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 from torch import nn
 
 from lift3dvla.data.datamodules import split_episodes
@@ -90,11 +91,14 @@ def _ridge(x: np.ndarray, y: np.ndarray, alphas: tuple[float, ...]) -> list[tupl
     pair per alpha; the Gram matrix is formed once for all of them."""
     x_mean, y_mean = x.mean(0), y.mean(0)
     xc = x - x_mean
-    gram, moment = xc.T @ xc, xc.T @ (y - y_mean)
     fits = []
-    for alpha in alphas:
-        weights = np.linalg.solve(gram + alpha * len(x) * np.eye(x.shape[1]), moment)
-        fits.append((weights, y_mean - x_mean @ weights))
+    # One BLAS thread: these matrices are small, and OpenBLAS's threads spin while a training process
+    # holds the cores (measured beside a fit: 2.2 s a call with two threads, 0.03 s with one).
+    with threadpool_limits(1, user_api="blas"):
+        gram, moment = xc.T @ xc, xc.T @ (y - y_mean)
+        for alpha in alphas:
+            weights = np.linalg.solve(gram + alpha * len(x) * np.eye(x.shape[1]), moment)
+            fits.append((weights, y_mean - x_mean @ weights))
     return fits
 
 

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
-from lift3dvla.models.backbone import ScratchGrid, add_lora, create_vit, positional_grid
+from lift3dvla.models.backbone import ScratchGrid, add_lora, create_vit, merge_lora, positional_grid
 from lift3dvla.models.lifting import FaceOrientation, FrontView, VirtualPlaneEmbedding
 from lift3dvla.models.tokenizer import PointTokenizer
 from lift3dvla.models.workspace import WorkspaceNormalization
@@ -92,23 +92,51 @@ class LiftedPointEncoder(nn.Module):
         image_path: bool = False,
     ) -> None:
         super().__init__()
-        # Everything needed to rebuild this encoder from an export (see ``save_export``).
-        self.config = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         if trainable not in TRAINABLE_SETS:
             raise ValueError(f"trainable must be one of {TRAINABLE_SETS}, got {trainable!r}")
         if trainable in ("lora", "lora+tokenizer", "lift3d") and lora_rank < 1:
             raise ValueError(f"trainable={trainable!r} needs LoRA: set lora_rank >= 1 (got {lora_rank})")
+        # The architecture as built: fixed for the encoder's life, the part of ``config`` nothing changes.
+        self._architecture = {
+            "backbone": backbone, "depth": depth, "num_groups": num_groups, "group_size": group_size,
+            "workspace_min": workspace_min, "workspace_max": workspace_max, "front_view": front_view, "faces": faces,
+            "scratch_grid": scratch_grid, "image_path": image_path,
+        }
+        self.pretrained_path = pretrained_path  # where the ViT's weights came from (None: from scratch)
         self.vit = create_vit(backbone, pretrained_path, depth, scratch_grid)
-        self.fixed_grid = pretrained_path is None  # the sine-cosine grid of a from-scratch ViT never learns
         self.image_path = image_path
         self.embed_dim = self.vit.embed_dim
         self.tokenizer = PointTokenizer(self.embed_dim, num_groups, group_size)
         self.workspace = WorkspaceNormalization(workspace_min, workspace_max)
         self.lifting = VirtualPlaneEmbedding(*self.workspace.box, front_view, faces)
+        self.lora_rank, self.lora_alpha, self.lora_dropout = 0, None, 0.0
         if lora_rank > 0:
-            add_lora(self.vit, lora_rank, lora_alpha, lora_dropout)
+            self.replace_lora(lora_rank, lora_alpha, lora_dropout)
         self.trainable = trainable
         self.set_trainable(trainable)
+
+    @property
+    def config(self) -> dict:
+        """Everything needed to rebuild this encoder (``from_config``; exports and policy checkpoints store
+        it), read from the encoder as it is now: its architecture, where its weights came from, its LoRA
+        (``replace_lora``) and what learns (``set_trainable``). The encoder is its one owner."""
+        return {
+            **self._architecture, "pretrained_path": self.pretrained_path, "lora_rank": self.lora_rank,
+            "lora_alpha": self.lora_alpha, "lora_dropout": self.lora_dropout, "trainable": self.trainable,
+        }
+
+    @property
+    def fixed_grid(self) -> bool:
+        """The sine-cosine grid of a from-scratch ViT never learns."""
+        return self.pretrained_path is None
+
+    def replace_lora(self, rank: int, alpha: float | None = None, dropout: float = 0.0) -> None:
+        """Fresh LoRA of ``rank`` on the attention: adapters the encoder already has are first merged into
+        the weights (same function, plain layers), as the paper fine-tunes a stage-1 encoder with a new rank."""
+        if self.lora_rank:
+            merge_lora(self.vit)
+        add_lora(self.vit, rank, alpha, dropout)
+        self.lora_rank, self.lora_alpha, self.lora_dropout = rank, alpha, dropout
 
     @property
     def num_prefix_tokens(self) -> int:
@@ -132,7 +160,7 @@ class LiftedPointEncoder(nn.Module):
             self.vit.pos_embed.requires_grad_(False)
         if not self.image_path:
             self.vit.patch_embed.requires_grad_(False)
-        self.trainable = self.config["trainable"] = trainable
+        self.trainable = trainable
 
     def normalize_points(self, points: torch.Tensor) -> torch.Tensor:
         """World-frame points (..., 3) -> workspace units (centre at 0, the box's longest half-side = 1)."""
@@ -189,7 +217,6 @@ class LiftedPointEncoder(nn.Module):
         """The architecture ``config`` describes, with LoRA and trainable set as recorded, ready for its
         weights: nothing is read from ``pretrained_path`` (the weights come from an export or checkpoint)."""
         encoder = cls(**{**config, "pretrained_path": None, "trainable": "all"})
-        encoder.fixed_grid = config.get("pretrained_path") is None
-        encoder.config["pretrained_path"] = config.get("pretrained_path")
+        encoder.pretrained_path = config.get("pretrained_path")  # recorded, not read
         encoder.set_trainable(config.get("trainable", "all"))
         return encoder

@@ -14,7 +14,6 @@ from pathlib import Path
 import torch
 
 from lift3dvla.errors import first_line
-from lift3dvla.models.backbone import add_lora, merge_lora
 from lift3dvla.models.encoder import EXPORT_FORMAT, LiftedPointEncoder, Trainable
 from lift3dvla.models.pointnet import PointNetEncoder
 
@@ -116,9 +115,6 @@ def load_lifted_encoder(
     if not isinstance(encoder, LiftedPointEncoder):
         raise ValueError(f"{path} holds a {type(encoder).__name__}, not a lifted encoder (LiftedPointEncoder)")
     if lora_rank:
-        if encoder.config["lora_rank"]:
-            merge_lora(encoder.vit)
-        add_lora(encoder.vit, lora_rank, lora_alpha, lora_dropout)
-        encoder.config.update(lora_rank=lora_rank, lora_alpha=lora_alpha, lora_dropout=lora_dropout)
+        encoder.replace_lora(lora_rank, lora_alpha, lora_dropout)
     encoder.set_trainable(trainable or encoder.trainable)
     return encoder.train()

@@ -25,10 +25,14 @@ def report(result: dict) -> None:
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()}))
 
 
-def preset_model_args(config: str, **overrides) -> dict:
-    """The ``model.init_args`` of a preset in ``configs/`` (so a benchmark measures what the preset trains),
-    with ``overrides``; paths to files the benchmark does not have are dropped."""
+def preset_model_args(config: str, cls: type, **overrides) -> dict:
+    """The ``model.init_args`` of a preset in ``configs/`` (so a benchmark measures what the preset trains)
+    for ``cls``, with ``overrides``: groups of settings (the VLA's ``llm``, ``action_layers``, ...) become
+    the dataclasses ``cls`` takes, as LightningCLI builds them; paths to files the benchmark does not have
+    are dropped."""
+    import dataclasses
     import os
+    import typing
 
     import yaml
 
@@ -36,4 +40,6 @@ def preset_model_args(config: str, **overrides) -> dict:
     with open(path) as f:
         args = dict(yaml.safe_load(f)["model"]["init_args"])
     args.pop("encoder_path", None)
-    return {**args, **overrides}
+    hints = typing.get_type_hints(cls.__init__)
+    groups = {k: hints[k](**v) for k, v in args.items() if isinstance(v, dict) and dataclasses.is_dataclass(hints.get(k))}
+    return {**args, **groups, **overrides}

@@ -30,25 +30,27 @@ from lightning.pytorch import Trainer
 sys.path.insert(0, os.path.dirname(__file__))
 from common import median_ms, preset_model_args, report  # noqa: E402
 
-from lift3dvla.data.normalize import Normalizer  # noqa: E402
 from lift3dvla.envs import ACTION_DIM, DEFAULT_CROP_BOX, STATE_DIM, MetaWorldPointCloudEnv  # noqa: E402
 from lift3dvla.evaluation import evaluate  # noqa: E402
 from lift3dvla.models import LiftedPointEncoder  # noqa: E402
+from lift3dvla.policies import VLAPolicy, observation_batch  # noqa: E402
 from lift3dvla.training import LayerwiseVLA, SingleTaskPolicy  # noqa: E402
-from lift3dvla.training.policy import observation_batch  # noqa: E402
 
 ENV = {"camera": "corner", "image_size": 224, "num_points": 1024, "crop_min": DEFAULT_CROP_BOX[0], "crop_max": DEFAULT_CROP_BOX[1]}
 
 
 def build_policy(kind: str, task: str) -> SingleTaskPolicy | LayerwiseVLA:
-    dims = {"state_dim": STATE_DIM, "action_dim": ACTION_DIM, "trained_tasks": [task], "env": ENV}
+    """The LightningModule (its checkpoint feeds the rollout workers) around a policy fitted to nothing:
+    normalisers over [-1, 1], the observation settings of ``ENV``, ``task``."""
+    dims = {"state_dim": STATE_DIM, "action_dim": ACTION_DIM}
     if kind == "mlp":
-        policy = SingleTaskPolicy(encoder=LiftedPointEncoder(lora_rank=2, trainable="lora"), **dims)
+        module = SingleTaskPolicy(encoder=LiftedPointEncoder(lora_rank=2, trainable="lora"), **dims)
     else:
-        policy = LayerwiseVLA(**preset_model_args("policy/vla-cpu.yaml", encoder=LiftedPointEncoder(trainable="none"), **dims))
-    policy.state_normalizer.load_state_dict(Normalizer.from_stats([-1.0] * STATE_DIM, [1.0] * STATE_DIM).state_dict())
-    policy.action_normalizer.load_state_dict(Normalizer.from_stats([-1.0] * ACTION_DIM, [1.0] * ACTION_DIM).state_dict())
-    return policy.eval()
+        args = preset_model_args("policy/vla-cpu.yaml", LayerwiseVLA, encoder=LiftedPointEncoder(trainable="none"), **dims)
+        module = LayerwiseVLA(**args)
+    corners = torch.tensor([[-1.0] * STATE_DIM, [1.0] * STATE_DIM]), torch.tensor([[-1.0] * ACTION_DIM, [1.0] * ACTION_DIM])
+    module.policy.adopt_data(*corners, ENV, [task])
+    return module.eval()
 
 
 def steps_per_s(env: MetaWorldPointCloudEnv, act, steps: int) -> float:
@@ -62,8 +64,8 @@ def steps_per_s(env: MetaWorldPointCloudEnv, act, steps: int) -> float:
 
 
 @torch.no_grad()
-def vla_chunk_timings(policy: LayerwiseVLA, obs: dict) -> dict:
-    model = policy.head
+def vla_chunk_timings(policy: VLAPolicy, obs: dict) -> dict:
+    model = policy.action_model
     prefix = policy.prefix(observation_batch(obs))
     noisy, t = torch.randn(1, model.horizon, model.action_dim), torch.tensor([99])
     cached = median_ms(lambda: model.sample(prefix, use_cache=True), repeats=20)
@@ -81,7 +83,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4, help="episodes per worker-count run (max 100 steps each)")
     args = parser.parse_args()
     torch.manual_seed(0)
-    policy = build_policy(args.policy, args.task)
+    module = build_policy(args.policy, args.task)
+    policy = module.policy
     env = MetaWorldPointCloudEnv(args.task, **ENV)
     zero = np.zeros(ACTION_DIM, dtype=np.float32)
     limit = steps_per_s(env, lambda obs: zero, args.steps)
@@ -100,7 +103,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "policy.ckpt")
         trainer = Trainer(accelerator="cpu", logger=False, enable_progress_bar=False)
-        trainer.strategy.connect(policy)
+        trainer.strategy.connect(module)
         trainer.save_checkpoint(path, weights_only=True)
         rates = {}
         for workers in (1, 2):

@@ -74,8 +74,8 @@ def build_module(stage: str, datamodule) -> GCMAE | LayerwiseVLA:
     if stage == "gcmae":
         return GCMAE()
     # The CPU preset on a frozen CPU-size encoder.
-    return LayerwiseVLA(**preset_model_args("policy/vla-cpu.yaml", encoder=LiftedPointEncoder(trainable="none"),
-                                            state_dim=datamodule.state_normalizer.dim, action_dim=datamodule.action_normalizer.dim))
+    return LayerwiseVLA(**preset_model_args("policy/vla-cpu.yaml", LayerwiseVLA, encoder=LiftedPointEncoder(trainable="none"),
+                                            state_dim=datamodule.state_dim, action_dim=datamodule.action_dim))
 
 
 def build_datamodule(stage: str, data: str, tasks: str, batch: int, workers: int):
@@ -102,8 +102,7 @@ class BareStep:
         self.stage, self.precision, self.calls = stage, precision, 0
         self.module = module = build_module(stage, datamodule)
         if stage == "vla":
-            module.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
-            module.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
+            module.policy.adopt_data(*datamodule.training_frames(), datamodule.observation_settings(), list(datamodule.tasks))
         self.optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
         loader = iter(datamodule.train_dataloader())
         self.batches = []
@@ -123,7 +122,7 @@ class BareStep:
         self.optimizer.zero_grad(set_to_none=True)
         with CONTEXTS[self.precision]():
             if self.stage == "vla":
-                loss, size = self.module.compute_loss(batch), len(batch["state"])
+                loss, size = self.module.policy.compute_loss(batch), len(batch["state"])
             else:
                 loss, size = self.module.model.forward_grouped(*batch).loss, len(batch[1])
         loss.backward()

@@ -56,8 +56,9 @@ class RunThroughput(Throughput):
 
 
 def _set_pretrained_path(section: dict, path: str) -> bool:
-    """Set ``pretrained_path`` where a model section names it (its own init_args or a nested class's)."""
-    init_args = section.get("init_args") or {}
+    """Set ``pretrained_path`` where a model section names it (its own init_args, a group of them such as
+    the VLA's ``llm``, or a nested class's)."""
+    init_args = (section.get("init_args") or {}) if "class_path" in section else section
     if "pretrained_path" in init_args:
         init_args["pretrained_path"] = path
         return True

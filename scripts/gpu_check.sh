@@ -7,7 +7,7 @@
 #   bash scripts/gpu_check.sh --cpu      # the same stages on the CPU (GPU_CHECK_ACCELERATOR=cpu), for the logic
 # Environment (all optional):
 #   CLIP_VIT_PATH  local CLIP ViT-B/16 weights for gcmae/paper.yaml's encoder pretrained_path (else a tiny random ViT)
-#   LLM_PATH       local LLaMA directory for vla-paper.yaml's pretrained_path (else a tiny random LLaMA)
+#   LLM_PATH       local LLaMA directory for vla-paper.yaml's llm.pretrained_path (else a tiny random LLaMA)
 #   DATA_DIR       collected stores holding $TASK (else 3 episodes are collected into the work dir)
 #   TASK (button-press), STEPS (5), BATCH (16 on a GPU, 2 on a CPU), DEVICES (1),
 #   GPU_CHECK_DIR  work directory (else a new one under /tmp), GPU_CHECK_ACCELERATOR (gpu | cpu)

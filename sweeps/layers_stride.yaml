@@ -1,5 +1,5 @@
 # Action layers x stride ablation of the layer-wise VLA (multi-task mean in the paper): the action head
-# reads `num_action_layers` LLM layers spaced `layer_stride` apart. One stage-1 encoder for every
+# reads `action_layers.count` LLM layers spaced `action_layers.stride` apart. One stage-1 encoder for every
 # point (set encoder_path to yours; the default is the quickstart's).
 #   lift3dvla sweep sweeps/layers_stride.yaml [--preset paper] [--dry-run]
 description: layer-wise VLA, action layers x stride
@@ -11,7 +11,7 @@ presets:
     overrides:
       # 16 layers so that 4 layers at stride 4 (4, 8, 12, 16) fit; the CPU preset's 8 would refuse s*(n-1) >= L.
       finetune: {model.init_args.encoder_path: runs/quickstart/runs/gcmae-cpu/quickstart/checkpoints/encoder.pt,
-                 model.init_args.llm_layers: 16}
+                 model.init_args.llm.layers: 16}
   paper:
     finetune: configs/policy/vla-paper.yaml
     evaluate: {tasks: paper13, episodes: 25, seeds: [1, 2, 3], workers: 8}
@@ -21,13 +21,13 @@ stages: [finetune, evaluate]
 space:
   layers_stride:
     choices:
-      1x1: {finetune: {model.init_args.num_action_layers: 1, model.init_args.layer_stride: 1}}
-      2x1: {finetune: {model.init_args.num_action_layers: 2, model.init_args.layer_stride: 1}}
-      2x2: {finetune: {model.init_args.num_action_layers: 2, model.init_args.layer_stride: 2}}
-      2x4: {finetune: {model.init_args.num_action_layers: 2, model.init_args.layer_stride: 4}}
-      4x1: {finetune: {model.init_args.num_action_layers: 4, model.init_args.layer_stride: 1}}
-      4x2: {finetune: {model.init_args.num_action_layers: 4, model.init_args.layer_stride: 2}}
-      4x4: {finetune: {model.init_args.num_action_layers: 4, model.init_args.layer_stride: 4}}
+      1x1: {finetune: {model.init_args.action_layers.count: 1, model.init_args.action_layers.stride: 1}}
+      2x1: {finetune: {model.init_args.action_layers.count: 2, model.init_args.action_layers.stride: 1}}
+      2x2: {finetune: {model.init_args.action_layers.count: 2, model.init_args.action_layers.stride: 2}}
+      2x4: {finetune: {model.init_args.action_layers.count: 2, model.init_args.action_layers.stride: 4}}
+      4x1: {finetune: {model.init_args.action_layers.count: 4, model.init_args.action_layers.stride: 1}}
+      4x2: {finetune: {model.init_args.action_layers.count: 4, model.init_args.action_layers.stride: 2}}
+      4x4: {finetune: {model.init_args.action_layers.count: 4, model.init_args.action_layers.stride: 4}}
 seeds: [0, 1, 2]
 objective: {metric: rollout/success_mean, direction: maximize}
 sampler: grid

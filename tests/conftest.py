@@ -52,7 +52,7 @@ def reach_policy(small_store_dir, tmp_path_factory):
     from lift3dvla.training import SingleTaskPolicy
 
     out = tmp_path_factory.mktemp("reach-policy")
-    policy = SingleTaskPolicy(encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32)
+    policy = SingleTaskPolicy(state_dim=4, action_dim=4, encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32)
     trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                       enable_model_summary=False, default_root_dir=out)
     trainer.fit(policy, datamodule=ActionChunkDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, val_episodes=0.0))

@@ -12,6 +12,11 @@ from lift3dvla.parsing.lightning import condensed_parse_error
 FIT = ["fit", "-c", "configs/policy/mlp-cpu.yaml", "--trainer.max_steps", "1"]
 
 
+def on_store(store_dir) -> list[str]:
+    """``fit`` on a real store: a policy is built for its data's sizes, read from the stores first."""
+    return [*FIT, "--data.init_args.data_dir", str(store_dir), "--data.init_args.tasks", "reach", "--data.init_args.num_points", "64"]
+
+
 def test_condensed_parse_error_names_the_innermost_field():
     message = ('Parser key "model":\n  Does not validate against any of the Union subtypes\n  Errors:\n'
                '    - Problem with given class_path \'x\':\n        Parser key "pooling":\n'
@@ -27,14 +32,14 @@ def test_condensed_parse_error_names_the_innermost_field():
         (["--model.init_args.encoder_trainable", "most"], "lift3dvla fit: encoder_trainable: Expected a typing.Literal"),
         (["--model.init_args.execute_steps", "3"], "lift3dvla fit: execute_steps must be in [1, horizon=1], got 3"),
         (["--model.init_args.encoder_path", "no/such/encoder.pt"], "lift3dvla fit: encoder file no/such/encoder.pt does not exist"),
-        (["--data.init_args.data_dir", "no/such/dir"], "lift3dvla fit: no/such/dir/button-press.zarr is not a zarr store"),
+        (["--data.init_args.data_dir", "no/such/dir"], "lift3dvla fit: no/such/dir/reach.zarr is not a zarr store"),
     ],
 )
-def test_fit_refuses_bad_settings_in_one_line(args, phrase, capsys, monkeypatch):
+def test_fit_refuses_bad_settings_in_one_line(args, phrase, small_store_dir, capsys, monkeypatch):
     monkeypatch.delenv("LIFT3DVLA_DEBUG", raising=False)
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])  # LightningCLI warns when given args beside pytest's argv
     try:
-        code = main([*FIT, *args])
+        code = main([*on_store(small_store_dir), *args])
     except SystemExit as exit_:  # the argument parser exits itself
         code = exit_.code
     err = capsys.readouterr().err.strip().splitlines()
@@ -42,11 +47,11 @@ def test_fit_refuses_bad_settings_in_one_line(args, phrase, capsys, monkeypatch)
     assert "Traceback" not in "\n".join(err) and len(err) <= 2, err
 
 
-def test_debug_shows_the_traceback(monkeypatch):
+def test_debug_shows_the_traceback(small_store_dir, monkeypatch):
     monkeypatch.setenv("LIFT3DVLA_DEBUG", "1")
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])
     with pytest.raises(ValueError, match="execute_steps"):
-        main([*FIT, "--model.init_args.execute_steps", "3"])
+        main([*on_store(small_store_dir), "--model.init_args.execute_steps", "3"])
 
 
 def _eval(args: list[str], capsys) -> tuple[int, list[str]]:

@@ -1,4 +1,4 @@
-"""Datasets, splits, normalisation, DataModules and PLY export on real collected stores."""
+"""Datasets, splits, normalisation (the policies' Normalizer), DataModules and PLY export on real collected stores."""
 
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ from lift3dvla.data import (
     DemoStore,
     GeometryDataModule,
     GeometryPairDataset,
-    Normalizer,
     export_ply,
     split_episodes,
     store_path,
 )
+from lift3dvla.models import Normalizer
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -161,19 +161,20 @@ def test_action_chunk_datamodule(small_store_dir, small_store):
     train_eps = {int(np.searchsorted(small_store.episode_ends, t, side="right")) for t in dm.train_dataset.frames}
     val_eps = {int(np.searchsorted(small_store.episode_ends, t, side="right")) for t in dm.val_dataset.frames}
     assert train_eps and val_eps and not train_eps & val_eps and train_eps | val_eps == {0, 1, 2}
-    # Statistics from the training split only.
-    train_actions = small_store.read("action", dm.train_dataset.frames)
-    np.testing.assert_allclose(dm.action_normalizer.low.numpy(), train_actions.min(0))
-    np.testing.assert_allclose(dm.action_normalizer.high.numpy(), train_actions.max(0))
+    # The sizes a policy is built for, and the frames its normalisers are fitted on: the training split's only.
+    assert (dm.state_dim, dm.action_dim) == (4, 4)
+    states, actions = dm.training_frames()
+    np.testing.assert_array_equal(actions.numpy(), small_store.read("action", dm.train_dataset.frames))
+    np.testing.assert_array_equal(states.numpy(), small_store.read("state", dm.train_dataset.frames))
     batch = next(iter(dm.train_dataloader()))
     assert batch["point_cloud"].shape == (16, 64, 3) and batch["action"].shape == (16, 4, 4) and len(batch["instruction"]) == 16
     assert dm.instructions == ["reach the goal position with the gripper"]
-    # The statistics travel in checkpoints: a fresh module restores them, before or after setup.
-    saved = dm.state_dict()
+    # The policy owns the statistics (they travel in its checkpoint): the data module keeps no copy.
+    assert dm.state_dict() == {}
     fresh = ActionChunkDataModule(str(small_store_dir), "reach", batch_size=16, val_episodes=0.0, num_points=64)
-    fresh.load_state_dict(saved)
+    assert fresh.action_dim == 4 and fresh.train_dataset is None  # read from the store's layout, before setup
     fresh.setup("fit")
-    assert torch.equal(fresh.action_normalizer.low, dm.action_normalizer.low) and fresh.val_dataloader() == []
+    assert len(fresh.training_frames()[1]) == small_store.num_frames and fresh.val_dataloader() == []
 
 
 def test_datamodules_check_the_stores(small_store_dir):

@@ -426,10 +426,10 @@ def test_worked_example_matches_collect_and_trains(tmp_path, capsys):
     gcmae = GCMAE(encoder=LiftedPointEncoder(depth=1, num_groups=16, group_size=8))
     geometry = GeometryDataModule(str(tmp_path / "data"), "reach", batch_size=4, num_points=256, frame_gap=4, val_episodes=0.5)
     Trainer(**trainer).fit(gcmae, datamodule=geometry)
-    policy = SingleTaskPolicy(encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32)
     chunks = ActionChunkDataModule(str(tmp_path / "data"), "reach", batch_size=8, num_points=256, val_episodes=0.5)
+    policy = SingleTaskPolicy(chunks.state_dim, chunks.action_dim, encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32)
     Trainer(**trainer).fit(policy, datamodule=chunks)
-    assert policy.hparams.env["camera"] == "corner,corner2"  # rollouts would rebuild the fused observation
+    assert policy.policy.env["camera"] == "corner,corner2"  # rollouts would rebuild the fused observation
 
 
 # -- 7-D and 14-D actions ----------------------------------------------------------------------------
@@ -440,7 +440,10 @@ def test_seven_and_fourteen_dimensional_actions_train_and_predict(action_dim, st
     from lightning.pytorch import Trainer
 
     from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
+    from lift3dvla.models.language import LLMConfig
+    from lift3dvla.models.vla import ActionLayersConfig
     from lift3dvla.training import LayerwiseVLA, SingleTaskPolicy
+    from lift3dvla.training.optim import AdamWConfig
 
     box = ((-0.5, 0.2, 0.005), (0.5, 1.0, 0.6))  # MetaWorld's: the lifted encoder's default workspace
     episodes = {f"demo_{i}": cloud_episode(i, counts=(90,) * 6, action_dim=action_dim, state_dim=state_dim, box=box) for i in range(3)}
@@ -453,15 +456,21 @@ def test_seven_and_fourteen_dimensional_actions_train_and_predict(action_dim, st
     def data(horizon):
         return ActionChunkDataModule(str(tmp_path / "data"), "arm", batch_size=6, num_points=32, horizon=horizon, val_episodes=0.34)
 
-    policy = SingleTaskPolicy(encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32, horizon=2, execute_steps=2)
-    vla = LayerwiseVLA(encoder=LiftedPointEncoder(depth=1, num_groups=8, group_size=8, trainable="none"), llm_layers=2, llm_width=32,
-                       llm_heads=2, num_action_layers=2, layer_stride=1, horizon=2, execute_steps=2, lr=1e-3)
-    for model in (policy, vla):
+    stores = data(2)
+    sizes = {"state_dim": stores.state_dim, "action_dim": stores.action_dim}  # what ``lift3dvla fit`` links from the data
+    assert sizes == {"state_dim": state_dim, "action_dim": action_dim}
+    policy = SingleTaskPolicy(encoder=PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), hidden_dim=32, horizon=2, execute_steps=2,
+                              **sizes)
+    vla = LayerwiseVLA(encoder=LiftedPointEncoder(depth=1, num_groups=8, group_size=8, trainable="none"),
+                       llm=LLMConfig(layers=2, width=32, heads=2), action_layers=ActionLayersConfig(count=2, stride=1), horizon=2,
+                       execute_steps=2, optimizer=AdamWConfig(lr=1e-3), **sizes)
+    for module in (policy, vla):
         datamodule = data(2)
         fit = Trainer(**trainer)
-        fit.fit(model, datamodule=datamodule)
-        assert (model.hparams.state_dim, model.hparams.action_dim) == (state_dim, action_dim)
-        assert np.isfinite(fit.validate(model, datamodule=datamodule, verbose=False)[0]["val/loss"])
+        fit.fit(module, datamodule=datamodule)
+        model = module.policy
+        assert (model.state_dim, model.action_dim) == (state_dim, action_dim)
+        assert np.isfinite(fit.validate(module, datamodule=datamodule, verbose=False)[0]["val/loss"])
         batch = next(iter(datamodule.val_dataloader()))
         model.eval()
         with torch.no_grad():
@@ -469,7 +478,7 @@ def test_seven_and_fourteen_dimensional_actions_train_and_predict(action_dim, st
         assert chunk.shape == (len(batch["state"]), 2, action_dim) and torch.isfinite(chunk).all()
         # Every action dimension (the rotation's too: absolute, as in the paper) has the training split's
         # own range in the checkpoint's normaliser, and predictions come back in it.
-        np.testing.assert_array_equal(model.action_normalizer.low.numpy(), datamodule.action_normalizer.low.numpy())
+        np.testing.assert_array_equal(model.action_normalizer.low.numpy(), datamodule.training_frames()[1].min(0).values.numpy())
         assert model.action_normalizer.low.shape == (action_dim,) and bool(model.action_normalizer.fitted)
 
 

@@ -9,8 +9,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-LAYERS = {"errors": 0, "geometry": 1, "envs": 2, "data": 3, "models": 4, "training": 5, "callbacks": 6,
-          "evaluation": 6, "parsing": 7, "sweeps": 8, "cli": 9}
+LAYERS = {"errors": 0, "geometry": 1, "envs": 2, "data": 3, "models": 4, "policies": 5, "training": 6, "callbacks": 7,
+          "evaluation": 7, "parsing": 8, "sweeps": 9, "cli": 10}
 # Imports against the order that are known and wait for their own change; each must still exist (a
 # mended one fails here until it is taken off the list).
 KNOWN = {
@@ -50,12 +50,11 @@ def test_no_layer_imports_a_higher_one():
     assert set(KNOWN) <= set(upward), f"mended, take off KNOWN: {set(KNOWN) - set(upward)}"
 
 
-@pytest.mark.parametrize("low,high", [("models", "training"), ("sweeps", "cli"), ("parsing", "cli")])
+@pytest.mark.parametrize("low,high", [("models", "training"), ("models", "policies"), ("policies", "training"),
+                                      ("sweeps", "cli"), ("parsing", "cli")])
 def test_layer_never_imports(low, high):
     assert _imports().get((low, high), []) == []
 
 
-@pytest.mark.xfail(strict=True, reason="evaluation/loading.py and evaluation/metaworld_agent.py import lift3dvla.training "
-                   "(the policy classes, observation_batch) until the policies move out of training/ (#16 items 1-3)")
 def test_evaluation_never_imports_training():
     assert _imports().get(("evaluation", "training"), []) == []

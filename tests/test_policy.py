@@ -23,13 +23,15 @@ from lift3dvla.envs import MetaWorldPointCloudEnv, make_vector_env
 from lift3dvla.envs.scripted import scripted_policy
 from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
 from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
-from lift3dvla.models import LiftedPointEncoder
+from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
+from lift3dvla.policies import MLPPolicy
 from lift3dvla.training import SingleTaskPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 TASK = "button-press"  # its target is visible in the cloud (reach's goal is not)
+DIMS = {"state_dim": 4, "action_dim": 4}  # MetaWorld's (``lift3dvla fit`` takes them from the data)
 
 
 def datamodule(store_dir, task: str = "reach", **kwargs) -> ActionChunkDataModule:
@@ -49,13 +51,13 @@ def trained(button_store_dir, tmp_path_factory):
     """A PointNet + state policy overfit on three button-press demonstrations."""
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("policy")
-    policy = SingleTaskPolicy(horizon=2, execute_steps=1, lr=3e-3)
+    module = SingleTaskPolicy(horizon=2, execute_steps=1, lr=3e-3, **DIMS)
     trainer = Trainer(accelerator="cpu", max_steps=400, logger=False, enable_checkpointing=False,
                       enable_progress_bar=False, enable_model_summary=False, default_root_dir=out)
-    trainer.fit(policy, datamodule=datamodule(button_store_dir, TASK, num_points=256))
+    trainer.fit(module, datamodule=datamodule(button_store_dir, TASK, num_points=256))
     path = out / "policy.ckpt"
     trainer.save_checkpoint(path)
-    return policy.eval(), path
+    return module.policy.eval(), path
 
 
 def test_overfit_policy_solves_its_demonstrations(trained, button_store_dir):
@@ -193,7 +195,7 @@ def test_eval_cli_refuses_a_checkpoint_that_is_not_a_policy(tmp_path):
 
 def test_policy_rejects_bad_settings(small_store_dir, tmp_path):
     with pytest.raises(ValueError, match="execute_steps"):
-        SingleTaskPolicy(horizon=2, execute_steps=3)
+        SingleTaskPolicy(horizon=2, execute_steps=3, **DIMS)
     policy = SingleTaskPolicy(state_dim=7, action_dim=7)
     trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
     with pytest.raises(ValueError, match="action_dim=4"):
@@ -201,7 +203,7 @@ def test_policy_rejects_bad_settings(small_store_dir, tmp_path):
 
 
 def test_seven_dof_actions_work_by_configuration():
-    policy = SingleTaskPolicy(state_dim=7, action_dim=7, horizon=4, execute_steps=2)
+    policy = MLPPolicy(PointNetEncoder(), state_dim=7, action_dim=7, horizon=4, execute_steps=2)
     batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 7)}
     policy.state_normalizer.fit(torch.rand(10, 7)), policy.action_normalizer.fit(torch.rand(10, 7))
     assert policy.predict_action_chunk(batch).shape == (3, 4, 7)
@@ -216,7 +218,7 @@ def test_pooling_chooses_the_feature_the_head_reads():
     expected = {"encoder": out.pooled, "mean": out.tokens.mean(1), "max": brute_max,
                 "mean_max": torch.cat([out.tokens.mean(1), brute_max], 1)}
     for pooling, feature in expected.items():
-        policy = SingleTaskPolicy(encoder=encoder, pooling=pooling, state_dim=4, action_dim=4).eval()
+        policy = MLPPolicy(encoder, pooling=pooling, **DIMS).eval()
         policy.state_normalizer.fit(torch.rand(10, 4))
         features = policy.features(batch)
         width = feature.shape[1]
@@ -225,7 +227,24 @@ def test_pooling_chooses_the_feature_the_head_reads():
         torch.testing.assert_close(features[:, width:], policy.state_normalizer(batch["state"]))
     assert not torch.allclose(out.pooled, out.tokens.mean(1))
     with pytest.raises(ValueError, match="pooling must be one of encoder, mean, max, mean_max"):
-        SingleTaskPolicy(pooling="sum")
+        SingleTaskPolicy(pooling="sum", **DIMS)
+
+
+def test_the_policy_owns_its_normalisers_fits_them_once_and_records_its_data(small_store_dir):
+    """The data module gives the sizes and the training frames; the policy fits its normalisers on them
+    once (a resumed or second fit keeps the checkpoint's), records the stores' settings and tasks, and
+    its config rebuilds it."""
+    dm = datamodule(small_store_dir)
+    dm.setup("fit")
+    policy = MLPPolicy(PointNetEncoder(embed_dim=32, hidden_dims=(16, 32)), dm.state_dim, dm.action_dim, horizon=2)
+    states, actions = dm.training_frames()
+    policy.adopt_data(states, actions, dm.observation_settings(), list(dm.tasks))
+    torch.testing.assert_close(policy.action_normalizer.low, actions.min(0).values)
+    torch.testing.assert_close(policy.state_normalizer.high, states.max(0).values)
+    policy.adopt_data(states * 2, actions * 2, dm.observation_settings(), list(dm.tasks))
+    torch.testing.assert_close(policy.action_normalizer.low, actions.min(0).values)
+    assert policy.trained_tasks == ["reach"] and policy.env_kwargs() == {**dm.observation_settings(), "rgb": False}
+    assert MLPPolicy.from_config(policy.config, policy.encoder).config == policy.config
 
 
 def test_precise_batch_norm_gives_validation_the_final_weights_statistics(small_store_dir, tmp_path):
@@ -235,20 +254,21 @@ def test_precise_batch_norm_gives_validation_the_final_weights_statistics(small_
 
     class RunningMeanAtValidation(Callback):
         def on_validation_epoch_start(self, trainer, pl_module):
-            self.seen = pl_module.head.mlp[1].running_mean.clone()
+            self.seen = pl_module.policy.head.mlp[1].running_mean.clone()
 
     dm = datamodule(small_store_dir, val_episodes=0.5)
     dm.setup("fit")
     n = len(dm.train_dataset)
     dm.batch_size = max(b for b in range(2, 17) if n % b == 0)  # the batches partition the training set
 
-    def fit(*callbacks) -> tuple[SingleTaskPolicy, torch.Tensor]:
+    def fit(*callbacks) -> tuple[MLPPolicy, torch.Tensor]:
         """The policy after 2 epochs, and the mean input of its first BatchNorm over the training set."""
         torch.manual_seed(0)
-        policy = SingleTaskPolicy(horizon=2, lr=1e-2)
+        module = SingleTaskPolicy(horizon=2, lr=1e-2, **DIMS)
         Trainer(accelerator="cpu", max_epochs=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                 enable_model_summary=False, default_root_dir=tmp_path, num_sanity_val_steps=0,
-                callbacks=list(callbacks)).fit(policy, datamodule=dm)
+                callbacks=list(callbacks)).fit(module, datamodule=dm)
+        policy = module.policy
         with torch.no_grad():
             batch = next(iter(torch.utils.data.DataLoader(dm.train_dataset, batch_size=n)))
             return policy, policy.head.mlp[0](policy.eval().features(batch)).mean(0)
@@ -273,7 +293,7 @@ def test_fit_refuses_a_lifted_encoder_whose_workspace_is_not_the_stores_crop_box
         encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8, workspace_min=tuple(crop_min), workspace_max=workspace_max)
         Trainer(accelerator="cpu", max_steps=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
                 enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path).fit(
-            SingleTaskPolicy(encoder=encoder, horizon=2), datamodule=datamodule(small_store_dir))
+            SingleTaskPolicy(encoder=encoder, horizon=2, **DIMS), datamodule=datamodule(small_store_dir))
 
     with pytest.raises(ValueError, match=r"encoder workspace_min=.*workspace_max=\[.*2\.0\] differ from the stores' crop box crop_min="):
         fit((crop_max[0], crop_max[1], 2.0))
@@ -294,7 +314,7 @@ def test_cosine_schedule_decays_the_learning_rate_to_zero_over_the_fit(small_sto
         recorder = LearningRates()
         Trainer(accelerator="cpu", max_epochs=2, limit_train_batches=4, limit_val_batches=0, logger=False,
                 enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-                default_root_dir=tmp_path, callbacks=[recorder]).fit(SingleTaskPolicy(horizon=2, lr=1e-2, lr_schedule=schedule),
+                default_root_dir=tmp_path, callbacks=[recorder]).fit(SingleTaskPolicy(horizon=2, lr=1e-2, lr_schedule=schedule, **DIMS),
                                           datamodule=datamodule(small_store_dir, batch_size=8))
         return recorder.seen
 
@@ -304,11 +324,11 @@ def test_cosine_schedule_decays_the_learning_rate_to_zero_over_the_fit(small_sto
     assert all(later <= earlier for earlier, later in zip(cosine, cosine[1:]))
     assert constant == [pytest.approx(1e-2)] * len(constant)
     with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine, got 'step'"):
-        SingleTaskPolicy(lr_schedule="step")
+        SingleTaskPolicy(lr_schedule="step", **DIMS)
 
 
 def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):
-    policy = SingleTaskPolicy(horizon=2)
+    policy = SingleTaskPolicy(horizon=2, **DIMS)
     callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=10, workers=1, run_at_fit_end=False)
     trainer = Trainer(accelerator="cpu", max_epochs=1, limit_train_batches=2, logger=TensorBoardLogger(tmp_path, name="tb"),
                       enable_checkpointing=False, enable_progress_bar=False, callbacks=[callback])

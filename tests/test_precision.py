@@ -20,6 +20,9 @@ from lift3dvla.evaluation import evaluate, load_policy
 from lift3dvla.geometry import chamfer_l2, gather_groups
 from lift3dvla.models import LiftedPointEncoder
 from lift3dvla.models.heads import masked_mse
+from lift3dvla.models.language import LLMConfig
+from lift3dvla.models.vla import ActionLayersConfig
+from lift3dvla.policies import MLPPolicy, VLAPolicy
 from lift3dvla.training import GCMAE, LayerwiseVLA, SingleTaskPolicy
 from lift3dvla.training import precision as precision_module
 from lift3dvla.training.precision import Bf16Support, Bf16WhereSupported, cpu_bf16_autocast, cpu_bf16_support, cpu_flags
@@ -35,6 +38,10 @@ GRAD_COSINE = 0.99
 # their size here, so the bf16 matmuls' rounding of the features (0.35% of them) is ~4% of what the head
 # sees: cosine 0.96, still far closer than two batches' fp32 gradients are to each other (0.29).
 POLICY_GRAD_COSINE = 0.9
+
+
+DIMS = {"state_dim": 4, "action_dim": 4}
+VLA = {"llm": LLMConfig(layers=4, width=64, heads=4), "action_layers": ActionLayersConfig(count=2, stride=2), "horizon": 4}
 
 
 def encoder(**kwargs) -> LiftedPointEncoder:
@@ -60,8 +67,9 @@ def action_datamodule(small_store_dir) -> ActionChunkDataModule:
 
 
 def with_normalizers(policy, datamodule):
-    policy.state_normalizer.load_state_dict(datamodule.state_normalizer.state_dict())
-    policy.action_normalizer.load_state_dict(datamodule.action_normalizer.state_dict())
+    states, actions = datamodule.training_frames()
+    policy.state_normalizer.fit(states)
+    policy.action_normalizer.fit(actions)
     return policy
 
 
@@ -213,10 +221,9 @@ def test_attention_runs_in_float32_inside_the_plugins_autocast(geometry_batch):
         gcmae(geometry_batch)
     assert attention.calls == 2 + 1 + 1
     # ... and transformers' LLaMA layers.
-    vla = LayerwiseVLA(encoder=encoder(trainable="none"), llm_layers=4, llm_width=64, llm_heads=4, num_action_layers=2,
-                       layer_stride=2, horizon=4, state_dim=4, action_dim=4)
+    vla = VLAPolicy(encoder(trainable="none"), **DIMS, **VLA)
     with torch.no_grad(), cpu_bf16_autocast() as attention:
-        vla.head(torch.randn(2, 10, 64), torch.randn(2, 4, 4), torch.tensor([3, 50]))
+        vla.action_model(torch.randn(2, 10, 64), torch.randn(2, 4, 4), torch.tensor([3, 50]))
     assert attention.calls == 4
 
 
@@ -243,8 +250,8 @@ def test_gcmae_bf16_matches_fp32_and_scores_its_bf16_predictions_in_float32(geom
 
 def test_single_task_policy_bf16_matches_fp32_with_its_mse_in_float32(action_datamodule, monkeypatch):
     torch.manual_seed(0)
-    policy = with_normalizers(SingleTaskPolicy(encoder=encoder(trainable="all"), pooling="mean_max", horizon=4,
-                                               execute_steps=1, state_dim=4, action_dim=4), action_datamodule)
+    policy = with_normalizers(MLPPolicy(encoder(trainable="all"), pooling="mean_max", horizon=4, execute_steps=1, **DIMS),
+                              action_datamodule)
     batch = next(iter(action_datamodule.train_dataloader()))
     assert_bf16_close_to_fp32(policy, lambda: policy.compute_loss(batch), grad_cosine=POLICY_GRAD_COSINE)
     recorder = MSERecorder()
@@ -257,9 +264,7 @@ def test_single_task_policy_bf16_matches_fp32_with_its_mse_in_float32(action_dat
 
 def test_layerwise_vla_bf16_matches_fp32_with_its_mse_in_float32(action_datamodule, monkeypatch):
     torch.manual_seed(0)
-    vla = with_normalizers(LayerwiseVLA(encoder=encoder(trainable="none"), llm_layers=4, llm_width=64, llm_heads=4,
-                                        num_action_layers=2, layer_stride=2, horizon=4, state_dim=4, action_dim=4),
-                           action_datamodule)
+    vla = with_normalizers(VLAPolicy(encoder(trainable="none"), **DIMS, **VLA), action_datamodule)
     batch = next(iter(action_datamodule.train_dataloader()))
     assert_bf16_close_to_fp32(vla, lambda: vla.compute_loss(batch))
     recorder = MSERecorder()
@@ -297,11 +302,12 @@ def test_gcmae_fits_in_bf16(small_store_dir, tmp_path):
 
 @pytest.mark.filterwarnings("ignore:You're using the WeightAveraging callback")
 def test_policy_fits_in_bf16_with_ema_and_precise_bn_and_its_checkpoint_evaluates(small_store_dir, tmp_path, monkeypatch):
-    """EMA copies the policy before its setup builds the head and loads the normalisers (the policy's
-    ``configure_model`` does both first); precise BN recomputes the statistics with a float32 forward,
+    """EMA copies the module before its setup fits the policy's normalisers (the module's
+    ``configure_model`` does it first); precise BN recomputes the statistics with a float32 forward,
     the one rollouts run; the checkpoint holds the averaged float32 weights and evaluates."""
     torch.manual_seed(0)
-    policy = SingleTaskPolicy(encoder=encoder(trainable="all"), pooling="mean_max", hidden_dim=32)
+    module = SingleTaskPolicy(encoder=encoder(trainable="all"), pooling="mean_max", hidden_dim=32, **DIMS)
+    policy = module.policy
     autocast_on: list[bool] = []
     compute_loss = policy.compute_loss
     monkeypatch.setattr(policy, "compute_loss", lambda batch: autocast_on.append(torch.is_autocast_enabled("cpu")) or compute_loss(batch))
@@ -309,7 +315,7 @@ def test_policy_fits_in_bf16_with_ema_and_precise_bn_and_its_checkpoint_evaluate
     datamodule = ActionChunkDataModule(str(small_store_dir), "reach", batch_size=16, num_points=64, horizon=1, val_episodes=0.34)
     trainer = bf16_trainer(tmp_path, -1, [ema, precise_bn], max_epochs=1, limit_train_batches=3,
                            precision=None, plugins=[Bf16WhereSupported(force=True)])  # the presets' way, on any CPU
-    trainer.fit(policy, datamodule=datamodule)
+    trainer.fit(module, datamodule=datamodule)
     assert trainer.precision == "bf16-mixed" and torch.isfinite(trainer.callback_metrics["train/loss"])
     # the sanity check's validation batch (the averaged copy's normalisers loaded), 3 training steps in bf16,
     # precise BN's 2 batches in float32, the epoch's validation batch in bf16
@@ -320,7 +326,7 @@ def test_policy_fits_in_bf16_with_ema_and_precise_bn_and_its_checkpoint_evaluate
     trainer.save_checkpoint(path)
     reloaded = load_policy(path)
     assert_float32_weights(reloaded)
-    averaged = ema._average_model.module.state_dict()
+    averaged = ema._average_model.module.policy.state_dict()
     assert all(torch.equal(value, averaged[name]) for name, value in reloaded.state_dict().items())
     results = evaluate(str(path), ["reach"], [0], 1, workers=0, max_steps=5, progress=False)
     assert len(results) == 1 and results[0].error is None
@@ -328,8 +334,7 @@ def test_policy_fits_in_bf16_with_ema_and_precise_bn_and_its_checkpoint_evaluate
 
 def test_vla_fits_in_bf16_and_its_checkpoint_plans_in_float32(small_store_dir, tmp_path):
     torch.manual_seed(0)
-    vla = LayerwiseVLA(encoder=encoder(trainable="none"), llm_layers=4, llm_width=64, llm_heads=4,
-                       num_action_layers=2, layer_stride=2, horizon=4)
+    vla = LayerwiseVLA(encoder=encoder(trainable="none"), **DIMS, **VLA)
     datamodule = ActionChunkDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, horizon=4, val_episodes=0.34)
     trainer = bf16_trainer(tmp_path, 2)
     trainer.fit(vla, datamodule=datamodule)

@@ -57,7 +57,7 @@ def test_a_smoke_file_of_another_kind_of_stage_is_refused(monkeypatch):
     """Why there are three files: LightningCLI refuses model keys the model does not take."""
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])
     error = parse_fit(["-c", str(ROOT / "configs/policy/mlp-paper.yaml"), "-c", str(ROOT / "configs/smoke/tiny-vla.yaml")])
-    assert error is not None and ("llm_layers" in error or "pretrained_path" in error), error
+    assert error is not None and ("llm" in error or "action_layers" in error), error
 
 
 def test_the_paper_vla_fsdp_strategy_wraps_modules_the_vla_has():
@@ -68,15 +68,17 @@ def test_the_paper_vla_fsdp_strategy_wraps_modules_the_vla_has():
     from lightning.pytorch.strategies import FSDPStrategy, Strategy
 
     from lift3dvla.models import LiftedPointEncoder
-    from lift3dvla.training import LayerwiseVLA
+    from lift3dvla.models.language import LLMConfig
+    from lift3dvla.models.vla import ActionLayersConfig
+    from lift3dvla.policies import VLAPolicy
 
     parser = ArgumentParser()
     parser.add_argument("--strategy", type=Strategy)
     config = {"strategy": _yaml("configs/policy/vla-paper.yaml")["trainer"]["strategy"]}
     strategy = parser.instantiate_classes(parser.parse_object(config)).strategy
     assert isinstance(strategy, FSDPStrategy)
-    vla = LayerwiseVLA(encoder=LiftedPointEncoder(depth=1, num_groups=8, group_size=8), llm_layers=2, llm_width=32,
-                       llm_heads=2, num_action_layers=2, layer_stride=1, state_dim=4, action_dim=4)
+    vla = VLAPolicy(LiftedPointEncoder(depth=1, num_groups=8, group_size=8), state_dim=4, action_dim=4,
+                    llm=LLMConfig(layers=2, width=32, heads=2), action_layers=ActionLayersConfig(count=2, stride=1))
     for policy in (strategy.kwargs["auto_wrap_policy"], strategy._activation_checkpointing_kwargs["auto_wrap_policy"]):
         assert sum(isinstance(m, tuple(policy._module_classes)) for m in vla.modules()) == 2  # the 2 decoder layers
 
@@ -91,9 +93,10 @@ def _build(config: str, *args: str):
                              cli_class=CheckedLightningCLI, run=False)
 
 
-def test_the_paper_stage1_export_builds_each_paper_stage2_encoder_with_the_same_function(tmp_path, monkeypatch):
+def test_the_paper_stage1_export_builds_each_paper_stage2_encoder_with_the_same_function(rgb_store_dir, tmp_path, monkeypatch):
     """gcmae/paper.yaml trains LoRA r = 8; mlp-paper.yaml asks for r = 2 (merged first: same function,
-    fresh rank-2 adapters, only they learn); vla-paper.yaml keeps the rank-8 adapters, frozen."""
+    fresh rank-2 adapters, only they learn); vla-paper.yaml keeps the rank-8 adapters, frozen. (A policy
+    is built for its data's sizes, so stage 2 is built on a store.)"""
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])
     monkeypatch.chdir(tmp_path)  # the smoke loggers' runs/smoke
     torch.manual_seed(0)
@@ -109,7 +112,7 @@ def test_the_paper_stage1_export_builds_each_paper_stage2_encoder_with_the_same_
     ranks = {"configs/policy/mlp-paper.yaml": 2, "configs/policy/vla-paper.yaml": 8}
     for config, rank in ranks.items():
         policy = _build(config, "--model.init_args.encoder_path", str(tmp_path / "encoder.pt"),
-                        "--data.init_args.data_dir", str(tmp_path)).model
+                        "--data.init_args.data_dir", str(rgb_store_dir), "--data.init_args.tasks", "button-press").model
         encoder = policy.encoder.eval()
         assert {p.shape[0] for n, p in encoder.named_parameters() if "lora_A" in n} == {rank}, config
         torch.testing.assert_close(encoder(points, camera).tokens, reference, atol=1e-4, rtol=1e-4)
@@ -265,7 +268,7 @@ def test_gpu_check_keeps_each_presets_accelerator_strategy_and_weights_after_its
     if weights_at == "encoder":
         assert kept["model"]["init_args"]["encoder"]["init_args"]["pretrained_path"] == weights
     elif weights_at == "model":
-        assert kept["model"]["init_args"]["pretrained_path"] == weights
+        assert kept["model"]["init_args"]["llm"]["pretrained_path"] == weights
     else:
         assert "model" not in kept
     (tmp_path / "kept.yaml").write_text(yaml.safe_dump(kept))

@@ -40,7 +40,7 @@ def evil(tmp_path):
 def test_crafted_files_are_refused_by_every_loader_and_run_nothing(evil):
     checkpoint, export, marker = evil
     for load, path in [(load_policy, checkpoint), (load_encoder, export), (load_encoder, checkpoint),
-                       (load_lifted_encoder, export), (lambda p: SingleTaskPolicy(encoder_path=str(p)), export)]:
+                       (load_lifted_encoder, export), (lambda p: SingleTaskPolicy(4, 4, encoder_path=str(p)), export)]:
         with pytest.raises(ValueError, match="could run code: refused"):
             load(path)
     with pytest.raises(ValueError, match="could run code: refused"):  # the rollout workers' checkpoint
@@ -66,7 +66,7 @@ def test_eval_and_fit_clis_refuse_crafted_files_and_run_nothing(evil, small_stor
 def test_policy_classes_come_from_an_allow_list_not_from_the_file(tmp_path):
     path = tmp_path / "foreign.ckpt"
     torch.save({"policy_class": "os.system", "encoder_class": "lift3dvla.models.pointnet.PointNetEncoder", "state_dict": {}}, path)
-    with pytest.raises(ValueError, match="policy_class 'os.system' is not one of lift3dvla.training"):
+    with pytest.raises(ValueError, match="policy_class 'os.system' is not one of lift3dvla.policies"):
         load_policy(path)
     torch.save({"encoder_class": "subprocess.Popen", "encoder_config": {}, "state_dict": {}}, path)
     with pytest.raises(ValueError, match="encoder class 'subprocess.Popen' is not one of"):

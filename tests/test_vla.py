@@ -20,9 +20,11 @@ from lift3dvla.data import ActionChunkDataModule
 from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.evaluation import load_policy
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.language import build_llm
-from lift3dvla.models.vla import LayerwiseActionModel, action_layers, step_groups
+from lift3dvla.models.language import LLMConfig, build_llm
+from lift3dvla.models.vla import ActionLayersConfig, DiffusionConfig, LayerwiseActionModel, action_layers, step_groups
+from lift3dvla.policies import VLAPolicy
 from lift3dvla.training import LayerwiseVLA
+from lift3dvla.training.optim import AdamWConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("reach", "button-press")
@@ -32,14 +34,18 @@ def tiny_encoder(**kwargs) -> LiftedPointEncoder:
     return LiftedPointEncoder(depth=1, num_groups=16, group_size=8, trainable="none", **kwargs)
 
 
+DIMS = {"state_dim": 4, "action_dim": 4}  # MetaWorld's (``lift3dvla fit`` takes them from the data)
+TINY_LLM = LLMConfig(layers=4, width=64, heads=4)
+
+
 def tiny_vla(**kwargs) -> LayerwiseVLA:
-    defaults = dict(llm_layers=4, llm_width=64, llm_heads=4, num_action_layers=2, layer_stride=2, horizon=4, lr=1e-3)
-    return LayerwiseVLA(encoder=tiny_encoder(), **{**defaults, **kwargs})
+    defaults = dict(llm=TINY_LLM, action_layers=ActionLayersConfig(count=2, stride=2), horizon=4, optimizer=AdamWConfig(lr=1e-3))
+    return LayerwiseVLA(encoder=tiny_encoder(), **{**DIMS, **defaults, **kwargs})
 
 
-def tiny_action_model(num_layers=2, width=32, **kwargs) -> LayerwiseActionModel:
+def tiny_action_model(num_layers=2, width=32, count=4, stride=2, **kwargs) -> LayerwiseActionModel:
     llm, _ = build_llm(None, num_layers, width, 2, None, 128)
-    return LayerwiseActionModel(llm, state_dim=4, action_dim=3, **kwargs)
+    return LayerwiseActionModel(llm, state_dim=4, action_dim=3, layers=ActionLayersConfig(count, stride), **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -69,13 +75,13 @@ def test_steps_split_into_consecutive_groups():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(num_action_layers=3, layer_stride=2), "layer_stride \\* \\(num_action_layers - 1\\)"),  # 2 * 2 >= 4
-        (dict(num_action_layers=4, layer_stride=1, horizon=2), "num_action_layers=4 must be <= horizon=2"),
-        (dict(num_action_layers=2, layer_stride=1, horizon=3), "horizon=3 must be a multiple of num_action_layers=2"),
+        (dict(action_layers=ActionLayersConfig(3, 2)), "action_layers.stride \\* \\(action_layers.count - 1\\)"),  # 2 * 2 >= 4
+        (dict(action_layers=ActionLayersConfig(4, 1), horizon=2), "action_layers.count=4 must be <= horizon=2"),
+        (dict(action_layers=ActionLayersConfig(2, 1), horizon=3), "horizon=3 must be a multiple of action_layers.count=2"),
         (dict(execute_steps=5), "execute_steps"),
-        (dict(point_dim=128), "point_dim=128 disagrees with the stage-1 encoder, which gives 192"),
-        (dict(num_point_tokens=64), "num_point_tokens=64 disagrees"),
-        (dict(llm_width=66, llm_heads=4), "llm_width=66 must be a multiple of llm_heads=4"),
+        (dict(llm=LLMConfig(layers=4, width=66, heads=4)), "llm.width=66 must be a multiple of llm.heads=4"),
+        (dict(llm=LLMConfig(layers=4, width=64, heads=4, lora_rank=-1)), "llm.lora_rank must be >= 0"),
+        (dict(diffusion=DiffusionConfig(train_timesteps=10, inference_steps=20)), "diffusion.inference_steps must be in"),
     ],
 )
 def test_bad_settings_fail_at_construction(kwargs, message):
@@ -85,7 +91,7 @@ def test_bad_settings_fail_at_construction(kwargs, message):
 
 def test_heads_read_the_layers_they_claim():
     torch.manual_seed(0)
-    model = tiny_action_model(num_layers=32, width=32, horizon=8, num_action_layers=4, layer_stride=4).eval()
+    model = tiny_action_model(num_layers=32, width=32, horizon=8, count=4, stride=4).eval()
     assert model.layers == [20, 24, 28, 32]
     prefix, noisy, t = torch.randn(2, 5, 32), torch.randn(2, 8, 3), torch.tensor([10, 60])
     with torch.no_grad():
@@ -102,7 +108,7 @@ def test_heads_read_the_layers_they_claim():
 def test_ddim_four_steps_returns_the_overfit_training_action():
     torch.manual_seed(0)
     torch.set_num_threads(1)  # this tiny model is overhead-bound; threads only add contention
-    model = tiny_action_model(horizon=4, num_action_layers=2, layer_stride=1)
+    model = tiny_action_model(horizon=4, count=2, stride=1)
     assert list(model.sample_scheduler.config.items()) and model.inference_steps == 4
     prefix, target = torch.randn(1, 6, 32), torch.rand(1, 4, 3) * 1.6 - 0.8
 
@@ -123,7 +129,7 @@ def test_ddim_four_steps_returns_the_overfit_training_action():
 
 def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once():
     torch.manual_seed(0)
-    model = tiny_action_model(num_layers=4, horizon=4, num_action_layers=2, layer_stride=2).eval()
+    model = tiny_action_model(num_layers=4, horizon=4, count=2, stride=2).eval()
     prefix = torch.randn(3, 20, 32)
     lengths: list[int] = []
     hook = model.llm.layers[0].register_forward_hook(lambda m, i, o: lengths.append(i[0].shape[1]))
@@ -155,11 +161,11 @@ def test_a_saved_llama_loads_through_pretrained_path(tmp_path):
 
     folder = tmp_path / "tiny-llama"
     _save_tiny_llama(folder, "press the button from the front".split())
-    vla = LayerwiseVLA(encoder=tiny_encoder(), pretrained_path=str(folder), num_action_layers=3, layer_stride=1,
-                       horizon=3, state_dim=4, action_dim=4, max_instruction_tokens=8)
+    vla = VLAPolicy(tiny_encoder(), llm=LLMConfig(pretrained_path=str(folder), max_instruction_tokens=8),
+                    action_layers=ActionLayersConfig(3, 1), horizon=3, **DIMS)
     saved = LlamaForCausalLM.from_pretrained(folder).model.state_dict()
-    loaded = vla.head.llm.state_dict()
-    assert vla.head.llm.config.num_hidden_layers == 3 and vla.head.layers == [1, 2, 3]
+    loaded = vla.action_model.llm.state_dict()
+    assert vla.action_model.llm.config.num_hidden_layers == 3 and vla.action_model.layers == [1, 2, 3]
     assert all(torch.equal(saved[k], loaded[k]) for k in saved)
     ids = vla.instruction_tokenizer(["press the button"])[0].tolist()
     assert ids[:3] == [vla.instruction_tokenizer.tokenizer.convert_tokens_to_ids(w) for w in ("press", "the", "button")]
@@ -168,17 +174,17 @@ def test_a_saved_llama_loads_through_pretrained_path(tmp_path):
     for f in folder.glob("tokenizer*"):
         f.unlink()
     with pytest.raises(ValueError, match="pretrained_path .* has no tokenizer"):
-        LayerwiseVLA(encoder=tiny_encoder(), pretrained_path=str(folder), num_action_layers=1)
+        VLAPolicy(tiny_encoder(), llm=LLMConfig(pretrained_path=str(folder)), action_layers=ActionLayersConfig(1), **DIMS)
     for f in folder.glob("*.safetensors"):
         f.unlink()
     with pytest.raises(ValueError, match="pretrained_path .* has no weights"):
-        LayerwiseVLA(encoder=tiny_encoder(), pretrained_path=str(folder), num_action_layers=1)
+        VLAPolicy(tiny_encoder(), llm=LLMConfig(pretrained_path=str(folder)), action_layers=ActionLayersConfig(1), **DIMS)
 
 
 def test_instruction_longer_than_the_context_fails_before_training(two_task_dir, tmp_path):
-    vla = tiny_vla(max_instruction_tokens=10)
+    vla = tiny_vla(llm=LLMConfig(layers=4, width=64, heads=4, max_instruction_tokens=10))
     trainer = Trainer(accelerator="cpu", max_steps=1, logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
-    with pytest.raises(ValueError, match="longer than max_instruction_tokens=10"):
+    with pytest.raises(ValueError, match="longer than llm.max_instruction_tokens=10"):
         trainer.fit(vla, datamodule=datamodule(two_task_dir))
     assert trainer.global_step == 0
 
@@ -192,7 +198,7 @@ def test_multitask_fit_logs_rollouts_per_task_and_reloads(two_task_dir, tmp_path
     trainer.fit(vla, datamodule=datamodule(two_task_dir))
     scalars = set(EventAccumulator(str(tmp_path / "tb/version_0")).Reload().Tags()["scalars"])
     assert {"train/loss", "rollout/success_mean", *(f"rollout/success/{t}" for t in TASKS)} <= scalars
-    assert vla.hparams.trained_tasks == list(TASKS)
+    assert vla.policy.trained_tasks == list(TASKS)
 
     path = tmp_path / "vla.ckpt"
     trainer.save_checkpoint(path)
@@ -200,8 +206,8 @@ def test_multitask_fit_logs_rollouts_per_task_and_reloads(two_task_dir, tmp_path
     dm = datamodule(two_task_dir)
     dm.setup("fit")
     batch = next(iter(dm.train_dataloader()))
-    vla.eval(), vla.reset(), loaded.reset()
-    torch.testing.assert_close(loaded.predict_action_chunk(batch), vla.predict_action_chunk(batch))
+    vla.eval(), vla.policy.reset(), loaded.reset()
+    torch.testing.assert_close(loaded.predict_action_chunk(batch), vla.policy.predict_action_chunk(batch))
 
 
 def test_vla_cpu_config_trains_and_evaluates_through_the_cli(two_task_dir, tmp_path):
@@ -213,7 +219,7 @@ def test_vla_cpu_config_trains_and_evaluates_through_the_cli(two_task_dir, tmp_p
     tiny_encoder().save_export(encoder)
     run = [sys.executable, "-m", "lift3dvla.cli"]
     fit = [*run, "fit", "-c", str(tmp_path / "vla.yaml"), f"--model.init_args.encoder_path={encoder}",
-           "--model.init_args.llm_layers=2", "--model.init_args.llm_width=64", "--model.init_args.num_action_layers=1",
+           "--model.init_args.llm.layers=2", "--model.init_args.llm.width=64", "--model.init_args.action_layers.count=1",
            f"--data.init_args.data_dir={two_task_dir}", f"--data.init_args.tasks={','.join(TASKS)}",
            "--data.init_args.num_points=64", "--data.init_args.num_workers=0", "--data.init_args.val_episodes=0",
            "--trainer.max_steps=2", "--trainer.enable_progress_bar=false"]
@@ -240,5 +246,5 @@ def test_paper_config_names_fsdp_over_llama_layers():
     assert isinstance(strategy, FSDPStrategy)
     assert LlamaDecoderLayer in strategy.kwargs["auto_wrap_policy"]._module_classes
     model = config["model"]["init_args"]
-    assert (model["num_action_layers"], model["layer_stride"], model["horizon"], model["lr"]) == (4, 4, 4, 1e-4)
-    assert action_layers(32, model["num_action_layers"], model["layer_stride"]) == [20, 24, 28, 32]
+    assert (model["action_layers"], model["horizon"], model["optimizer"]["lr"]) == ({"count": 4, "stride": 4}, 4, 1e-4)
+    assert action_layers(32, model["action_layers"]["count"], model["action_layers"]["stride"]) == [20, 24, 28, 32]

@@ -34,23 +34,27 @@ model:
   init_args:
     encoder_path: null   # required: the stage-1 encoder.pt (or GC-MAE checkpoint), loaded frozen
     encoder_trainable: none
-    pretrained_path: null   # null: a fresh small LLaMA from the sizes below
-    llm_layers: 8
-    llm_width: 128   # 256 costs ~3x the time per step here (about 200 tokens a sample)
-    llm_heads: 4
-    llm_lora_rank: 0   # full fine-tuning, as the paper
-    max_instruction_tokens: 72   # the longest MetaWorld instruction is 68 byte tokens with bos/eos
-    num_action_layers: 2
-    layer_stride: 2
+    llm:
+      pretrained_path: null   # null: a fresh small LLaMA from the sizes below
+      layers: 8
+      width: 128   # 256 costs ~3x the time per step here (about 200 tokens a sample)
+      heads: 4
+      lora_rank: 0   # full fine-tuning, as the paper
+      max_instruction_tokens: 72   # the longest MetaWorld instruction is 68 byte tokens with bos/eos
+    action_layers:
+      count: 2
+      stride: 2
     horizon: 4
     execute_steps: 4
-    train_timesteps: 100
-    inference_steps: 4
-    use_cache: true
-    # From scratch at batch 16 a larger rate than the paper's 1e-4 (pretrained 7B LLM) is needed.
-    lr: 3.0e-4
-    weight_decay: 0.01
-    warmup_fraction: 0.05
+    diffusion:
+      train_timesteps: 100
+      inference_steps: 4
+      use_cache: true
+    optimizer:
+      # From scratch at batch 16 a larger rate than the paper's 1e-4 (pretrained 7B LLM) is needed.
+      lr: 3.0e-4
+      weight_decay: 0.01
+      warmup_fraction: 0.05
 data:
   class_path: lift3dvla.data.ActionChunkDataModule
   init_args:

@@ -3,7 +3,7 @@
 # stride s = 4 (layers 20, 24, 28, 32), H = 4, full fine-tuning at lr 1e-4 for 300 epochs in bf16 on
 # the 13 MetaWorld tasks. FSDP shards the LLM's decoder layers; for DDP add -c configs/trainer/ddp.yaml.
 #   lift3dvla fit -c configs/policy/vla-paper.yaml --model.init_args.encoder_path runs/gcmae-paper/.../encoder.pt \
-#     --model.init_args.pretrained_path checkpoints/prismatic-llama2-7b
+#     --model.init_args.llm.pretrained_path checkpoints/prismatic-llama2-7b
 #   lift3dvla eval --ckpt runs/policy-vla-paper/version_0/checkpoints/last.ckpt --tasks paper13 --episodes 20 --seeds 0,1,2 --workers 16
 seed_everything: 0
 trainer:
@@ -45,19 +45,23 @@ model:
   init_args:
     encoder_path: null      # required: the paper-scale stage-1 encoder.pt
     encoder_trainable: none
-    pretrained_path: null   # required: a local LLaMA-2 7B directory (config.json, weights, tokenizer)
-    llm_lora_rank: 0        # full fine-tuning
-    max_instruction_tokens: 48
-    num_action_layers: 4
-    layer_stride: 4
+    llm:
+      pretrained_path: null   # required: a local LLaMA-2 7B directory (config.json, weights, tokenizer)
+      lora_rank: 0            # full fine-tuning
+      max_instruction_tokens: 48
+    action_layers:
+      count: 4
+      stride: 4
     horizon: 4
     execute_steps: 4
-    train_timesteps: 100
-    inference_steps: 4
-    use_cache: true
-    lr: 1.0e-4
-    weight_decay: 0.0
-    warmup_fraction: 0.03
+    diffusion:
+      train_timesteps: 100
+      inference_steps: 4
+      use_cache: true
+    optimizer:
+      lr: 1.0e-4
+      weight_decay: 0.0
+      warmup_fraction: 0.03
 data:
   class_path: lift3dvla.data.ActionChunkDataModule
   init_args:

@@ -8,7 +8,7 @@
 # its fixed sine-cosine grid; nothing is read or downloaded), keeping the preset's LoRA rank and
 # trainable set; bf16-mixed runs as CPU autocast.
 # Why one file per kind of stage: LightningCLI refuses keys the model does not accept (GC-MAE has no
-# llm_layers, the MLP policy no encoder of its own), and a list in a later config replaces the earlier
+# llm, the MLP policy no encoder of its own), and a list in a later config replaces the earlier
 # one, so trainer.callbacks repeats the presets' callbacks at toy size (tests/test_presets.py checks
 # their classes and order against every preset of the kind). The trainer settings are the same in the
 # three smoke files, but for the logger's name and the callbacks.

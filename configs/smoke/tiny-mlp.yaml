@@ -7,7 +7,7 @@
 #     --data.init_args.data_dir DIR --data.init_args.tasks TASK
 #   lift3dvla eval --ckpt runs/smoke/mlp/version_0/checkpoints/last.ckpt --episodes 1 --max-steps 5 --workers 0
 # Why one file per kind of stage: LightningCLI refuses keys the model does not accept (GC-MAE has no
-# llm_layers, the MLP policy no encoder of its own), and a list in a later config replaces the earlier
+# llm, the MLP policy no encoder of its own), and a list in a later config replaces the earlier
 # one, so trainer.callbacks repeats the presets' callbacks at toy size (tests/test_presets.py checks
 # their classes and order against every preset of the kind). The trainer settings are the same in the
 # three smoke files, but for the logger's name and the callbacks.

@@ -6,7 +6,7 @@
 #     --model.init_args.encoder_path runs/smoke/gcmae/version_0/checkpoints/encoder.pt \
 #     --data.init_args.data_dir DIR --data.init_args.tasks TASK
 # Why one file per kind of stage: LightningCLI refuses keys the model does not accept (GC-MAE has no
-# llm_layers, the MLP policy no encoder of its own), and a list in a later config replaces the earlier
+# llm, the MLP policy no encoder of its own), and a list in a later config replaces the earlier
 # one, so trainer.callbacks repeats the presets' callbacks at toy size (tests/test_presets.py checks
 # their classes and order against every preset of the kind). The trainer settings are the same in the
 # three smoke files, but for the logger's name and the callbacks.
@@ -49,13 +49,15 @@ trainer:
         logging_interval: step
 model:
   init_args:
-    pretrained_path: null   # a random 2-layer LLaMA with the byte tokenizer instead of a local LLaMA-2 7B
-    llm_layers: 2
-    llm_width: 64
-    llm_heads: 2
-    max_instruction_tokens: 72   # byte tokens: the longest MetaWorld instruction is 68 (LLaMA's tokenizer: fewer)
-    num_action_layers: 2         # 2 layers hold n = 2 action layers at stride 1 (the paper's n = 4, s = 4 needs > 12)
-    layer_stride: 1
+    llm:
+      pretrained_path: null   # a random 2-layer LLaMA with the byte tokenizer instead of a local LLaMA-2 7B
+      layers: 2
+      width: 64
+      heads: 2
+      max_instruction_tokens: 72   # byte tokens: the longest MetaWorld instruction is 68 (LLaMA's tokenizer: fewer)
+    action_layers:
+      count: 2    # 2 layers hold n = 2 action layers at stride 1 (the paper's n = 4, s = 4 needs > 12)
+      stride: 1
 data:
   init_args:
     batch_size: 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import move_data_to_device
 from torch import nn
@@ -14,12 +15,12 @@ from torch.utils.data import DataLoader
 class _LossForward(nn.Module):
     """``update_bn`` calls ``model(batch)``: here that is the policy's training forward."""
 
-    def __init__(self, policy: LightningModule) -> None:
+    def __init__(self, policy: nn.Module, device: torch.device) -> None:
         super().__init__()
-        self.policy = policy
+        self.policy, self.device = policy, device
 
     def forward(self, batch: dict) -> None:
-        self.policy.compute_loss(move_data_to_device(batch, self.policy.device))
+        self.policy.compute_loss(move_data_to_device(batch, self.device))
 
 
 class PreciseBatchNorm(Callback):
@@ -34,7 +35,8 @@ class PreciseBatchNorm(Callback):
     still moves, that lag alone left eval-mode losses 2 to 100 times those of recomputed statistics
     (docs/results.md).
 
-    The module must implement ``compute_loss(batch)`` (every DemonstrationPolicy does). Each rank
+    The LightningModule's ``policy`` must implement ``compute_loss(batch)`` (every
+    ``lift3dvla.policies.Policy`` does). Each rank
     recomputes on its own shard; DDP broadcasts rank 0's buffers at the next forward.
     """
 
@@ -50,4 +52,4 @@ class PreciseBatchNorm(Callback):
         loader = trainer.train_dataloader
         # A loader of its own, in this process: the training loader's persistent workers keep one iterator.
         batches = DataLoader(loader.dataset, batch_sampler=loader.batch_sampler, collate_fn=loader.collate_fn)
-        update_bn(itertools.islice(batches, self.num_batches), _LossForward(pl_module))
+        update_bn(itertools.islice(batches, self.num_batches), _LossForward(pl_module.policy, pl_module.device))

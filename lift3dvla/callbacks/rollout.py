@@ -63,7 +63,7 @@ class RolloutEvaluation(Callback):
             self.run(trainer, pl_module)
 
     def run(self, trainer: Trainer, pl_module: LightningModule) -> dict:
-        tasks = self.tasks or list(pl_module.hparams.get("trained_tasks") or [])
+        tasks = self.tasks or list(getattr(getattr(pl_module, "policy", None), "trained_tasks", None) or [])
         if not tasks:
             raise ValueError("RolloutEvaluation needs `tasks`, or a policy that records its training tasks")
         self._last_step = trainer.global_step

@@ -5,7 +5,7 @@
 
 eval.json: ``per_episode`` (task, seed, success, first_success_step, episode_return, steps, error),
 ``per_task`` (success rate per evaluation seed, mean and std over seeds), ``overall`` (mean over
-tasks), and the checkpoint, its config and the package versions.
+tasks), and the checkpoint, its policy's config and the package versions.
 """
 
 from __future__ import annotations
@@ -50,20 +50,21 @@ def main(argv: list[str]) -> int:
 
     try:
         policy = load_policy(args.ckpt)
-        tasks = resolve_tasks(args.tasks) if args.tasks else list(policy.hparams.get("trained_tasks") or [])
+        tasks = resolve_tasks(args.tasks) if args.tasks else list(policy.trained_tasks)
     except (ValueError, FileNotFoundError) as error:
         fail(str(error))
     if not tasks:
         fail("--tasks is needed: the checkpoint does not record its training tasks")
-    trained = list(policy.hparams.get("trained_tasks") or [])
+    trained = list(policy.trained_tasks)
     untrained = [t for t in tasks if trained and t not in trained]
     if untrained and not args.allow_untrained_tasks:
         fail(f"--tasks: {', '.join(untrained)} not among the policy's training tasks ({', '.join(trained)}); "
              "pass --allow-untrained-tasks to roll them out anyway")
-    dims = (policy.hparams.get("state_dim"), policy.hparams.get("action_dim"))
+    dims = (policy.state_dim, policy.action_dim)
     if dims != (STATE_DIM, ACTION_DIM):
         fail(f"{args.ckpt} has state_dim={dims[0]}, action_dim={dims[1]}; MetaWorld needs {STATE_DIM} and {ACTION_DIM}")
-    config = {k: v for k, v in policy.hparams.items() if k not in ("encoder",)}
+    config = {"policy": type(policy).__name__, **policy.config, "encoder": type(policy.encoder).__name__,
+              "encoder_config": policy.encoder.config}
     del policy
 
     start = time.time()

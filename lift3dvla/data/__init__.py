@@ -1,4 +1,4 @@
-"""Demonstration data: zarr stores, datasets, normalisation, PLY export and Lightning DataModules.
+"""Demonstration data: zarr stores, datasets, PLY export and Lightning DataModules.
 
 Collection (``lift3dvla.data.collect``) drives the simulator and is imported on its own.
 """
@@ -6,7 +6,6 @@ Collection (``lift3dvla.data.collect``) drives the simulator and is imported on 
 from lift3dvla.data.datamodules import ActionChunkDataModule, GeometryDataModule, split_episodes
 from lift3dvla.data.datasets import ActionChunkDataset, GeometryPairDataset
 from lift3dvla.data.export import export_ply
-from lift3dvla.data.normalize import Normalizer
 from lift3dvla.data.store import (
     CorruptStoreError,
     DemoStore,
@@ -27,7 +26,6 @@ __all__ = [
     "GeometryPairDataset",
     "IncompatibleStoreError",
     "IncompleteStoreError",
-    "Normalizer",
     "NotAStoreError",
     "StoreError",
     "StoreLayout",

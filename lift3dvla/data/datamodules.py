@@ -1,8 +1,9 @@
 """LightningDataModules over one or several task stores (multi-task mixing), split by episode.
 
 ``GeometryDataModule`` feeds GC-MAE pretraining with frame pairs, ``ActionChunkDataModule`` the
-policies with observation / action-chunk items and the normalisers fitted on its training split.
-Constructor arguments are type-hinted for LightningCLI.
+policies with observation / action-chunk items, the sizes a policy is built for, and the training
+frames its normalisers are fitted on (the policy owns them). Constructor arguments are type-hinted
+for LightningCLI.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
 
 from lift3dvla.data.augment import augment_scene, check_augmentation
 from lift3dvla.data.datasets import ActionChunkDataset, GeometryPairDataset
-from lift3dvla.data.normalize import Normalizer
 from lift3dvla.data.store import DemoStore, store_path
 from lift3dvla.envs.tasks import INSTRUCTIONS, resolve_tasks
 
@@ -52,6 +52,17 @@ def resolve_store_tasks(spec: str | list[str], data_dir: str) -> list[str]:
     return tasks or resolve_tasks(spec)  # nothing named: resolve_tasks says so
 
 
+def env_settings(store_attrs: dict) -> dict:
+    """The env settings a store was collected with (camera, image size, point count, crop box)."""
+    return {
+        "camera": store_attrs["camera"]["name"],
+        "image_size": int(store_attrs["camera"]["image_size"]),
+        "num_points": int(store_attrs["num_points"]),
+        "crop_min": tuple(store_attrs["crop_box"]["min"]),
+        "crop_max": tuple(store_attrs["crop_box"]["max"]),
+    }
+
+
 class _DemoDataModule(LightningDataModule):
     """Opening, checking and splitting the stores; the loaders. Subclasses build the datasets."""
 
@@ -75,7 +86,7 @@ class _DemoDataModule(LightningDataModule):
         self.data_dir, self.tasks = data_dir, resolve_store_tasks(tasks, data_dir)
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.val_episodes, self.max_episodes = val_episodes, max_episodes
-        self.num_points, self.action_dim = num_points, action_dim
+        self.num_points, self.expected_action_dim = num_points, action_dim
         split_episodes(2, val_episodes, seed, "check")  # reject a bad fraction now, not at setup
         self.stores: list[DemoStore] = []
         self.train_dataset: Dataset | None = None
@@ -89,8 +100,8 @@ class _DemoDataModule(LightningDataModule):
             layout = store.layout
             if layout.num_points != self.num_points:
                 raise ValueError(f"num_points={self.num_points} but {store.path} holds clouds of {layout.num_points} points")
-            if self.action_dim is not None and layout.action_dim != self.action_dim:
-                raise ValueError(f"action_dim={self.action_dim} but {store.path} holds {layout.action_dim}-D actions")
+            if self.expected_action_dim is not None and layout.action_dim != self.expected_action_dim:
+                raise ValueError(f"action_dim={self.expected_action_dim} but {store.path} holds {layout.action_dim}-D actions")
             count = min(store.num_episodes, self.max_episodes or store.num_episodes)
             t, v = split_episodes(count, self.val_episodes, self.seed, task)
             train.append(t)
@@ -154,14 +165,16 @@ class GeometryDataModule(_DemoDataModule):
 
 
 class ActionChunkDataModule(_DemoDataModule):
-    """Observation / action-chunk items for the policies, mixed over tasks, with normalisers.
+    """Observation / action-chunk items for the policies, mixed over tasks.
 
-    ``state_normalizer`` / ``action_normalizer`` are fitted on the training split's frames only and
-    saved in Lightning checkpoints (``state_dict``); ``instructions[i]`` is task i's instruction.
-    ``balance_tasks`` draws training items so that every task is equally likely.
-    ``augment_shift`` (metres), ``augment_scale`` (relative) and ``augment_jitter`` (metres) move the
-    scene of each training batch (``lift3dvla.data.augment``; 0: off, the default); validation sees
-    the demonstrations as recorded.
+    ``state_dim`` / ``action_dim`` are the stores' sizes, read before setup so that ``lift3dvla fit``
+    builds the policy for them (``lift3dvla.parsing.lightning``); ``training_frames()`` gives the
+    training split's states and actions, which the policy fits its normalisers on once (it owns and
+    checkpoints them); ``observation_settings()`` the settings the stores were collected with;
+    ``instructions[i]`` is task i's instruction. ``balance_tasks`` draws training items so that every
+    task is equally likely. ``augment_shift`` (metres), ``augment_scale`` (relative) and
+    ``augment_jitter`` (metres) move the scene of each training batch (``lift3dvla.data.augment``; 0:
+    off, the default); validation sees the demonstrations as recorded.
     """
 
     def __init__(
@@ -186,10 +199,27 @@ class ActionChunkDataModule(_DemoDataModule):
         check_augmentation(augment_shift, augment_scale, augment_jitter)
         self.horizon, self.rgb, self.balance_tasks = horizon, rgb, balance_tasks
         self.augmentation = {"shift": augment_shift, "scale": augment_scale, "jitter": augment_jitter}
-        self.state_normalizer: Normalizer | None = None
-        self.action_normalizer: Normalizer | None = None
         self.instructions: list[str] = []
-        self._restored: dict[str, torch.Tensor] | None = None
+        self._sizes: tuple[int, int] | None = None
+
+    @property
+    def state_dim(self) -> int:
+        """S: the stores' state size (from their layouts; setup is not needed)."""
+        return self._store_sizes()[0]
+
+    @property
+    def action_dim(self) -> int:
+        """A: the stores' action size (from their layouts; setup is not needed)."""
+        return self._store_sizes()[1]
+
+    def _store_sizes(self) -> tuple[int, int]:
+        if self._sizes is None:
+            stores = self.stores or [DemoStore.open(store_path(self.data_dir, task)) for task in self.tasks]
+            sizes = {task: (store.layout.state_dim, store.layout.action_dim) for task, store in zip(self.tasks, stores)}
+            if len(set(sizes.values())) > 1:
+                raise ValueError(f"the task stores hold different (state_dim, action_dim): {sizes}; one policy trains on stores alike")
+            self._sizes = next(iter(sizes.values()))
+        return self._sizes
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_dataset is not None:
@@ -198,17 +228,26 @@ class ActionChunkDataModule(_DemoDataModule):
         self.train_dataset = ActionChunkDataset(self.stores, train, self.horizon, self.rgb)
         self.val_dataset = ActionChunkDataset(self.stores, val, self.horizon, self.rgb) if any(val) else []
         self.instructions = self.train_dataset.instructions
-        self._fit_normalizers()
 
-    def _fit_normalizers(self) -> None:
+    def training_frames(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The states (N, S) and actions (N, A) of the training split's frames (after ``setup``): what a
+        policy fits its normalisers on (``lift3dvla.policies.Policy.adopt_data``)."""
         data = self.train_dataset
         frames = [data.frames[data.store_index == s] for s in range(len(self.stores))]
         states = torch.cat([values[f] for values, f in zip(data.states, frames)])
         actions = torch.cat([values[f] for values, f in zip(data.actions, frames)])
-        self.state_normalizer = Normalizer(states.shape[1]).fit(states)
-        self.action_normalizer = Normalizer(actions.shape[1]).fit(actions)
-        if self._restored is not None:  # a checkpoint's statistics win over refitting
-            self.load_state_dict(self._restored)
+        return states, actions
+
+    def observation_settings(self) -> dict:
+        """The env settings the stores were collected with (after ``setup``; ``env_settings``), which
+        rollouts reproduce: one policy trains on stores collected alike."""
+        settings = [env_settings(store.attrs) for store in self.stores]
+        if any(s != settings[0] for s in settings):
+            raise ValueError(
+                "the task stores were collected with different observation settings (camera, image size, points, "
+                f"crop box): {dict(zip(self.tasks, settings))}; collect them alike to train one policy"
+            )
+        return settings[0]
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         """Training batches only: the scene augmentation (``lift3dvla.data.augment``), on the device."""
@@ -223,21 +262,3 @@ class ActionChunkDataModule(_DemoDataModule):
         per_store = dataset.frames_per_store()
         weights = torch.from_numpy(1.0 / per_store[dataset.store_index])
         return WeightedRandomSampler(weights, num_samples=len(dataset), replacement=True, generator=generator)
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        if self.state_normalizer is None:
-            return {}
-        return {
-            **{f"state_normalizer.{k}": v for k, v in self.state_normalizer.state_dict().items()},
-            **{f"action_normalizer.{k}": v for k, v in self.action_normalizer.state_dict().items()},
-        }
-
-    def load_state_dict(self, state_dict: dict[str, torch.Tensor]) -> None:
-        if not state_dict:
-            return
-        if self.state_normalizer is None:  # before setup: applied once the stores are open
-            self._restored = dict(state_dict)
-            return
-        for name in ("state_normalizer", "action_normalizer"):
-            part = {k.split(".", 1)[1]: v for k, v in state_dict.items() if k.startswith(name + ".")}
-            getattr(self, name).load_state_dict(part)

@@ -2,7 +2,7 @@
 
 Both take ``stores`` (one per task) and ``episodes`` (per store, the episode indices to use: the
 train or validation split), so frames of one episode never fall in two splits. States and actions
-are returned raw: the policy owns the normalisers (``lift3dvla.data.normalize``).
+are returned raw: the policy owns the normalisers (``lift3dvla.models.normalize``).
 """
 
 from __future__ import annotations

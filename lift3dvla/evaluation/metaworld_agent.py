@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from lift3dvla.models.action_queue import ActionQueues
-from lift3dvla.training.policy import observation_batch
+from lift3dvla.policies import Policy, observation_batch
 
 
 class MetaWorldAgent:
@@ -15,7 +15,7 @@ class MetaWorldAgent:
     stacked over envs), ``reset(env_mask)`` at episode ends. Each env keeps its own action queue, so
     chunked policies re-plan per env; the envs that need a plan are planned in one batch."""
 
-    def __init__(self, policy) -> None:
+    def __init__(self, policy: Policy) -> None:
         self.policy = policy.eval()
         self.actions = ActionQueues(policy.execute_steps)
 

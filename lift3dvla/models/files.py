@@ -3,7 +3,8 @@
 Every checkpoint and encoder file is read with ``torch.load(weights_only=True)``: tensors and plain
 containers (dict, list, str, numbers) only, never pickled objects, whose loading can run any code.
 Our own files hold nothing else: configs are stored as plain data and classes by name, looked up in
-allow-lists (``lift3dvla.evaluation.loading``), never imported from the file's words.
+allow-lists (``ENCODER_CLASSES`` here, ``lift3dvla.policies.checkpoint.POLICY_CLASSES``), never imported
+from the file's words.
 """
 
 from __future__ import annotations
@@ -69,14 +70,16 @@ def build_with_weights(cls: type, config: object, state_dict: object, source: st
 
 
 def policy_encoder(checkpoint: dict, source: str | Path) -> LiftedPointEncoder | PointNetEncoder:
-    """The encoder of a policy checkpoint (``encoder_class``, ``encoder_config`` and the ``encoder.``
-    entries of its ``state_dict``), built from the allow-list and loaded."""
+    """The encoder of a policy checkpoint (``encoder_class``, ``encoder_config`` and the encoder's entries
+    of its ``state_dict``: ``policy.encoder.``, or ``encoder.`` in checkpoints written before #16), built
+    from the allow-list and loaded."""
     if checkpoint.get("encoder_class") not in ENCODER_CLASSES:
         raise ValueError(f"{source}: encoder class {checkpoint.get('encoder_class')!r} is not one of {', '.join(ENCODER_CLASSES)}")
     weights = checkpoint.get("state_dict")
     if not isinstance(weights, dict):
         raise ValueError(f"{source}: its state_dict is not a dict of tensors (a damaged or foreign file)")
-    state = {k.removeprefix("encoder."): v for k, v in weights.items() if k.startswith("encoder.")}
+    prefix = "policy.encoder." if any(str(k).startswith("policy.encoder.") for k in weights) else "encoder."
+    state = {k.removeprefix(prefix): v for k, v in weights.items() if k.startswith(prefix)}
     return build_with_weights(ENCODER_CLASSES[checkpoint["encoder_class"]], checkpoint.get("encoder_config"), state, source)
 
 

@@ -7,6 +7,7 @@ with its tokenizer beside it. Nothing is ever downloaded.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -16,6 +17,28 @@ from transformers import AutoTokenizer, LlamaConfig, LlamaModel
 WEIGHT_PATTERNS = ("*.safetensors", "*.bin", "*.safetensors.index.json", "*.bin.index.json")
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model", "vocab.json")
 LLM_LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj"]
+
+
+@dataclass(frozen=True)
+class LLMConfig:
+    """The VLA's LLM (``model.init_args.llm`` in a config).
+
+    Args:
+        pretrained_path: a local LLaMA directory (``save_pretrained``; weights and tokenizer); None builds
+            a fresh LLaMA of ``layers`` x ``width`` with ``heads`` (``intermediate``: 4 x width when None)
+            and the byte tokenizer.
+        lora_rank: LoRA on the LLM's attention (0: full fine-tuning, the paper's).
+        max_instruction_tokens: the instruction context: every instruction is padded to it; a longer one
+            is an error.
+    """
+
+    pretrained_path: str | None = None
+    layers: int = 8
+    width: int = 256
+    heads: int = 4
+    intermediate: int | None = None
+    lora_rank: int = 0
+    max_instruction_tokens: int = 72
 
 
 class ByteTokenizer:
@@ -38,7 +61,7 @@ class InstructionTokenizer:
 
     def __init__(self, tokenizer, max_tokens: int) -> None:
         if max_tokens < 1:
-            raise ValueError(f"max_instruction_tokens must be >= 1, got {max_tokens}")
+            raise ValueError(f"llm.max_instruction_tokens must be >= 1, got {max_tokens}")
         self.tokenizer, self.max_tokens = tokenizer, max_tokens
         pad = getattr(tokenizer, "pad_token_id", None)
         self.pad_id = pad if pad is not None else tokenizer.eos_token_id
@@ -49,8 +72,8 @@ class InstructionTokenizer:
             ids = list(self.tokenizer.encode(text))
             if len(ids) > self.max_tokens:
                 raise ValueError(
-                    f"instruction {text!r} has {len(ids)} tokens, longer than max_instruction_tokens={self.max_tokens}; "
-                    "raise max_instruction_tokens or shorten the instruction"
+                    f"instruction {text!r} has {len(ids)} tokens, longer than llm.max_instruction_tokens={self.max_tokens}; "
+                    "raise llm.max_instruction_tokens or shorten the instruction"
                 )
             self._cache[text] = ids + [self.pad_id] * (self.max_tokens - len(ids))
         return self._cache[text]
@@ -85,7 +108,7 @@ def build_llm(
         tokenizer = AutoTokenizer.from_pretrained(path)
         return llm, tokenizer
     if width % num_heads:
-        raise ValueError(f"llm_width={width} must be a multiple of llm_heads={num_heads}")
+        raise ValueError(f"llm.width={width} must be a multiple of llm.heads={num_heads}")
     config = LlamaConfig(
         vocab_size=ByteTokenizer.vocab_size,
         hidden_size=width,
@@ -104,7 +127,7 @@ def build_llm(
 def add_llm_lora(llm: LlamaModel, rank: int, alpha: float | None = None, dropout: float = 0.0) -> LlamaModel:
     """LoRA on the attention projections of every decoder layer (peft, in place); freezes the rest."""
     if rank < 1:
-        raise ValueError(f"llm_lora_rank must be >= 1 to add LoRA, got {rank}")
+        raise ValueError(f"llm.lora_rank must be >= 1 to add LoRA, got {rank}")
     config = LoraConfig(r=rank, lora_alpha=alpha if alpha is not None else 2 * rank, lora_dropout=dropout,
                         target_modules=LLM_LORA_TARGETS)
     llm = inject_adapter_in_model(config, llm)

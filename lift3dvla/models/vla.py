@@ -9,6 +9,7 @@ sees the suffix: at inference its key/value cache is computed once and reused by
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -18,16 +19,36 @@ from transformers import DynamicCache, LlamaModel
 from lift3dvla.models.heads import masked_mse
 
 
+@dataclass(frozen=True)
+class ActionLayersConfig:
+    """Which LLM layers predict actions (``model.init_args.action_layers``): ``count`` n layers
+    ``stride`` s apart, ending at the last (``action_layers``; paper: n = 4, s = 4)."""
+
+    count: int = 4
+    stride: int = 2
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """The action denoising (``model.init_args.diffusion``): DDPM with ``train_timesteps`` steps for
+    training, DDIM with ``inference_steps`` for sampling (100 and 4); ``use_cache`` reuses the prefix's
+    key/value cache across denoising steps at inference."""
+
+    train_timesteps: int = 100
+    inference_steps: int = 4
+    use_cache: bool = True
+
+
 def action_layers(num_layers: int, num_action_layers: int, layer_stride: int) -> list[int]:
     """The 1-based LLM layers that predict actions: l_i = L - s*(n-1-i), i = 0..n-1, ending at L.
 
     L = 32, n = 4, s = 4 -> [20, 24, 28, 32]; n = 1 -> [L].
     """
     if num_action_layers < 1 or layer_stride < 1:
-        raise ValueError(f"num_action_layers and layer_stride must be >= 1, got {num_action_layers} and {layer_stride}")
+        raise ValueError(f"action_layers.count and action_layers.stride must be >= 1, got {num_action_layers} and {layer_stride}")
     if layer_stride * (num_action_layers - 1) >= num_layers:
         raise ValueError(
-            f"layer_stride * (num_action_layers - 1) = {layer_stride} * {num_action_layers - 1} must be < the "
+            f"action_layers.stride * (action_layers.count - 1) = {layer_stride} * {num_action_layers - 1} must be < the "
             f"LLM's {num_layers} layers (the first action layer would be layer {num_layers - layer_stride * (num_action_layers - 1)})"
         )
     return [num_layers - layer_stride * (num_action_layers - 1 - i) for i in range(num_action_layers)]
@@ -39,9 +60,9 @@ def step_groups(horizon: int, num_action_layers: int) -> list[range]:
     H = 8, n = 4 -> [0, 1], [2, 3], [4, 5], [6, 7].
     """
     if num_action_layers > horizon:
-        raise ValueError(f"num_action_layers={num_action_layers} must be <= horizon={horizon}")
+        raise ValueError(f"action_layers.count={num_action_layers} must be <= horizon={horizon}")
     if horizon % num_action_layers:
-        raise ValueError(f"horizon={horizon} must be a multiple of num_action_layers={num_action_layers}")
+        raise ValueError(f"horizon={horizon} must be a multiple of action_layers.count={num_action_layers}")
     size = horizon // num_action_layers
     return [range(i * size, (i + 1) * size) for i in range(num_action_layers)]
 
@@ -68,10 +89,10 @@ class LayerwiseActionModel(nn.Module):
     Args:
         llm: a transformers LlamaModel (its width D and layer count L).
         state_dim, action_dim: S and A.
-        horizon: H action steps per chunk; num_action_layers n and layer_stride s select the layers
+        horizon: H action steps per chunk; ``layers`` (n layers, stride s) selects the layers
             (``action_layers``); H must be a multiple of n.
-        train_timesteps: DDPM steps (100, squared-cosine betas, noise prediction).
-        inference_steps: DDIM steps at inference (4, "trailing" spacing so sampling starts at step 99).
+        diffusion: DDPM steps for training (100, squared-cosine betas, noise prediction), DDIM steps at
+            inference (4, "trailing" spacing so sampling starts at step 99), the key/value cache.
 
     Shapes: prefix (B, P, D) from ``state_token`` and the caller's tokens; noisy actions (B, H, A);
     timesteps (B,). Actions live in the normaliser's [-1, 1] range (samples are clipped to it).
@@ -83,18 +104,18 @@ class LayerwiseActionModel(nn.Module):
         state_dim: int,
         action_dim: int,
         horizon: int = 4,
-        num_action_layers: int = 4,
-        layer_stride: int = 2,
-        train_timesteps: int = 100,
-        inference_steps: int = 4,
+        layers: ActionLayersConfig = ActionLayersConfig(),
+        diffusion: DiffusionConfig = DiffusionConfig(),
     ) -> None:
         super().__init__()
         width, num_layers = llm.config.hidden_size, llm.config.num_hidden_layers
-        self.layers = action_layers(num_layers, num_action_layers, layer_stride)
-        self.groups = step_groups(horizon, num_action_layers)
+        self.layers = action_layers(num_layers, layers.count, layers.stride)
+        self.groups = step_groups(horizon, layers.count)
+        train_timesteps, inference_steps = diffusion.train_timesteps, diffusion.inference_steps
         if not 1 <= inference_steps <= train_timesteps:
-            raise ValueError(f"inference_steps must be in [1, train_timesteps={train_timesteps}], got {inference_steps}")
+            raise ValueError(f"diffusion.inference_steps must be in [1, diffusion.train_timesteps={train_timesteps}], got {inference_steps}")
         self.llm, self.horizon, self.action_dim, self.inference_steps = llm, horizon, action_dim, inference_steps
+        self.use_cache = diffusion.use_cache
         self.state_proj = nn.Linear(state_dim, width)
         self.timestep_embed = TimestepEmbedding(width)
         self.action_proj = nn.Linear(action_dim, width)
@@ -144,12 +165,13 @@ class LayerwiseActionModel(nn.Module):
         return masked_mse(self(prefix, noisy, timesteps), noise, mask)
 
     @torch.no_grad()
-    def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool = True) -> torch.Tensor:
+    def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool | None = None) -> torch.Tensor:
         """Actions (B, H, A) by DDIM from Gaussian noise.
 
-        With ``use_cache`` the first step runs the whole sequence once and keeps the prefix's key/value
+        With ``use_cache`` (None: the diffusion config's) the first step runs the whole sequence once and keeps the prefix's key/value
         cache; every later step runs only the 1 + H suffix tokens against it (the prefix is causal, so
         its keys and values do not depend on the suffix)."""
+        use_cache = self.use_cache if use_cache is None else use_cache
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(self.inference_steps, device=prefix.device)
         shape = (len(prefix), self.horizon, self.action_dim)

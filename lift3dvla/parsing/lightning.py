@@ -45,18 +45,39 @@ class OneLineErrorParser(LightningArgumentParser):
 
 
 class CheckedLightningCLI(LightningCLI):
-    """LightningCLI that reads a ``--ckpt_path`` file safely first, so a damaged or crafted checkpoint is
-    one line naming it (``read_weights_file``), not an unpickling traceback."""
+    """LightningCLI that builds a policy for the data's sizes, and reads a ``--ckpt_path`` file safely
+    first, so a damaged or crafted checkpoint is one line naming it (``read_weights_file``), not an
+    unpickling traceback.
+
+    The policies' ``state_dim`` and ``action_dim`` are the data module's (``ActionChunkDataModule``
+    reads them from its stores' layouts), given to the model when both are instantiated; a model or
+    data module without them (GC-MAE's) is left alone."""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        for size in ("state_dim", "action_dim"):
+            parser.link_arguments(f"data.{size}", f"model.init_args.{size}", apply_on="instantiate")
 
     def _parse_ckpt_path(self) -> None:
-        # LightningCLI's own hook: it torch.loads the file at start-up (for its hyperparameters).
+        # LightningCLI's own hook: it torch.loads the file at start-up and parses its hyperparameters as
+        # model arguments; a policy checkpoint written before #16 has them in the old form.
         from lift3dvla.models.files import read_weights_file
+        from lift3dvla.policies.checkpoint import is_legacy, upgrade_checkpoint
 
         subcommand = self.config.get("subcommand")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
         if ckpt_path and ckpt_path not in ("last", "best", "hpc") and not str(ckpt_path).startswith("registry"):
-            read_weights_file(ckpt_path, "checkpoint --ckpt_path")
+            checkpoint = read_weights_file(ckpt_path, "checkpoint --ckpt_path")
+            if is_legacy(checkpoint):
+                self._parse_hyperparameters(upgrade_checkpoint(checkpoint, ckpt_path)["hyper_parameters"])
+                return
         super()._parse_ckpt_path()
+
+    def _parse_hyperparameters(self, hparams: dict) -> None:
+        """What LightningCLI's ``_parse_ckpt_path`` does with a checkpoint's hyperparameters."""
+        hparams = {k: v for k, v in hparams.items() if k != "_instantiator"}
+        if "_class_path" in hparams:
+            hparams = {"class_path": hparams.pop("_class_path"), "dict_kwargs": hparams}
+        self.config = self.parser.parse_object({self.config.subcommand: {"model": hparams}}, self.config)
 
 
 def run_lightning_cli(args: list[str], cli_class: type[LightningCLI] | None = None, **kwargs) -> LightningCLI:

@@ -2,9 +2,22 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from lightning.pytorch import LightningModule
+
+
+@dataclass(frozen=True)
+class AdamWConfig:
+    """AdamW with cosine decay after a linear warm-up over the first ``warmup_fraction`` of the steps
+    (``model.init_args.optimizer`` of the VLA; ``adamw_cosine``)."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    warmup_fraction: float = 0.05
+    betas: tuple[float, float] = (0.9, 0.95)
 
 
 def adamw_cosine(

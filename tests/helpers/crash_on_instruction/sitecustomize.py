@@ -2,7 +2,7 @@
 a policy asked to act on the instruction in LIFT3DVLA_CRASH_INSTRUCTION kills its own process, so a
 rollout worker dies mid-episode as a segfaulting renderer would.
 
-It patches ``lift3dvla.training.policy`` only when a process imports it (an import hook): importing
+It patches ``lift3dvla.policies.base`` only when a process imports it (an import hook): importing
 it here would import torch in every Python process started with this PYTHONPATH, including those
 torch itself starts, each starting more.
 """
@@ -12,18 +12,18 @@ import importlib.machinery
 import os
 import sys
 
-TARGET = "lift3dvla.training.policy"
+TARGET = "lift3dvla.policies.base"
 
 
 def _patch(module) -> None:
-    act = module.PolicyMixin.act
+    act = module.Policy.act
 
     def act_or_die(self, observation):
         if observation.get("instruction") == os.environ["LIFT3DVLA_CRASH_INSTRUCTION"]:
             os._exit(3)
         return act(self, observation)
 
-    module.PolicyMixin.act = act_or_die
+    module.Policy.act = act_or_die
 
 
 class _PatchOnImport(importlib.abc.MetaPathFinder):

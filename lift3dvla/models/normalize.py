@@ -1,7 +1,8 @@
 """Per-dimension min-max normalisation to [-1, 1] (3D Diffusion Policy's "limits" normaliser).
 
-The statistics are buffers of an ``nn.Module``, so a policy that owns its normalisers carries them in
-its checkpoint and reproduces training-time scaling at rollout time.
+The statistics are buffers of an ``nn.Module``: the policy (``lift3dvla.policies``) owns its normalisers,
+fits them on its training data once, and carries them in its checkpoint, so rollouts reproduce the
+training-time scaling.
 """
 
 from __future__ import annotations

@@ -22,12 +22,12 @@ POLICY_FORMAT = "lift3dvla.policy/2"
 PREFIX = "policy."  # the LightningModules hold their policy as ``self.policy``
 
 
-def class_path(obj: object) -> str:
-    return f"{type(obj).__module__}.{type(obj).__qualname__}"
+def qualified_name(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 # The policy classes a checkpoint may name (looked up here, never imported from the file's words).
-POLICY_CLASSES: dict[str, type[Policy]] = {f"{c.__module__}.{c.__qualname__}": c for c in (MLPPolicy, VLAPolicy)}
+POLICY_CLASSES: dict[str, type[Policy]] = {qualified_name(c): c for c in (MLPPolicy, VLAPolicy)}
 # Format 1 named the LightningModule that held the policy.
 LEGACY_POLICY_CLASSES: dict[str, type[Policy]] = {
     "lift3dvla.training.policy.SingleTaskPolicy": MLPPolicy,
@@ -60,9 +60,9 @@ def policy_record(policy: Policy) -> dict:
     first built from (``lift3dvla.evaluation.load_policy``)."""
     return {
         "policy_format": POLICY_FORMAT,
-        "policy_class": class_path(policy),
+        "policy_class": qualified_name(type(policy)),
         "policy_config": policy.config,
-        "encoder_class": class_path(policy.encoder),
+        "encoder_class": qualified_name(type(policy.encoder)),
         "encoder_config": dict(policy.encoder.config),
     }
 
@@ -126,7 +126,7 @@ def upgrade_checkpoint(checkpoint: dict, source: str | Path) -> dict:
     upgraded = {
         **checkpoint,
         "policy_format": POLICY_FORMAT,
-        "policy_class": f"{cls.__module__}.{cls.__qualname__}",
+        "policy_class": qualified_name(cls),
         "policy_config": config,
         "hyper_parameters": grouped,
         "state_dict": upgrade_state_dict(cls, state_dict),

@@ -89,7 +89,7 @@ class VLAPolicy(Policy):
     @classmethod
     def from_config(cls, config: dict, encoder: nn.Module) -> VLAPolicy:
         groups = {"llm": LLMConfig, "action_layers": ActionLayersConfig, "diffusion": DiffusionConfig}
-        return cls(encoder, **{**config, **{name: group(**config[name]) for name, group in groups.items()}})
+        return cls(encoder, **{**config, **{name: group(**config.get(name, {})) for name, group in groups.items()}})
 
     def needs_images(self) -> bool:
         return self.image_tokens

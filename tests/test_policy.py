@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -130,12 +128,13 @@ def test_rollouts_are_deterministic_and_summaries_match_episodes(trained):
 
 def test_a_failing_rollout_is_reported_and_the_rest_go_on(trained):
     _, path = trained
-    results = evaluate(str(path), ["no-such-task", TASK], [0], 1, workers=1, max_steps=5, progress=False)
+    results = evaluate(str(path), ["no-such-task", TASK], [0], 1, workers=0, max_steps=5, progress=False)
     bad, good = results
     assert (bad.task, bad.success) == ("no-such-task", False) and "no-such-task" in bad.error
     assert good.task == TASK and good.error is None and good.steps > 0
 
 
+@pytest.mark.slow  # a spawned pool whose worker dies
 def test_a_dead_rollout_worker_is_reported_and_the_rest_go_on(trained, tmp_path, monkeypatch):
     from lift3dvla.envs import instruction
 
@@ -149,13 +148,21 @@ def test_a_dead_rollout_worker_is_reported_and_the_rest_go_on(trained, tmp_path,
     assert alive.task == TASK and alive.error is None and alive.steps == 5
 
 
-def test_eval_cli_writes_the_documented_json(trained, tmp_path):
+def eval_cli(*args: str) -> int:
+    """``lift3dvla eval ...`` in this process: its exit code (the argument parser exits itself)."""
+    from lift3dvla.cli import main
+
+    try:
+        return main(["eval", *args])
+    except SystemExit as exit_:
+        return exit_.code
+
+
+def test_eval_cli_writes_the_documented_json(trained, tmp_path, capsys):
     _, path = trained
     out = tmp_path / "eval.json"
-    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(path), "--tasks", TASK, "--episodes", "2",
-           "--seeds", "0,1", "--workers", "1", "--max-steps", "20", "--out", str(out), "--video-dir", str(tmp_path / "videos"), "--no-progress"]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
+    assert eval_cli("--ckpt", str(path), "--tasks", TASK, "--episodes", "2", "--seeds", "0,1", "--workers", "0", "--max-steps", "20",
+                    "--out", str(out), "--video-dir", str(tmp_path / "videos"), "--no-progress") == 0, capsys.readouterr().err[-3000:]
     report = json.loads(out.read_text())
     assert {"per_episode", "per_task", "overall", "checkpoint", "config", "versions"} <= set(report)
     episodes = report["per_episode"]
@@ -177,20 +184,19 @@ def test_eval_cli_writes_the_documented_json(trained, tmp_path):
         (["--seeds", "a,b"], "--seeds"),
     ],
 )
-def test_eval_cli_rejects_bad_input_before_rollouts(trained, tmp_path, args, message):
+def test_eval_cli_rejects_bad_input_before_rollouts(trained, tmp_path, capsys, args, message):
     _, path = trained
-    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(path), "--out", str(tmp_path / "e.json"), *args]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 2 and message in result.stderr, result.stderr[-2000:]
+    code = eval_cli("--ckpt", str(path), "--out", str(tmp_path / "e.json"), *args)
+    err = capsys.readouterr().err
+    assert code == 2 and message in err, err[-2000:]
     assert not (tmp_path / "e.json").exists()
 
 
-def test_eval_cli_refuses_a_checkpoint_that_is_not_a_policy(tmp_path):
+def test_eval_cli_refuses_a_checkpoint_that_is_not_a_policy(tmp_path, capsys):
     fake = tmp_path / "gcmae.ckpt"
     torch.save({"state_dict": {}, "encoder_export": {}}, fake)
-    cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(fake), "--tasks", "reach", "--out", str(tmp_path / "e.json")]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 2 and "not a lift3dvla policy checkpoint" in result.stderr
+    assert eval_cli("--ckpt", str(fake), "--tasks", "reach", "--out", str(tmp_path / "e.json")) == 2
+    assert "not a lift3dvla policy checkpoint" in capsys.readouterr().err
 
 
 def test_policy_rejects_bad_settings(small_store_dir, tmp_path):
@@ -329,7 +335,7 @@ def test_cosine_schedule_decays_the_learning_rate_to_zero_over_the_fit(small_sto
 
 def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):
     policy = SingleTaskPolicy(horizon=2, **DIMS)
-    callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=10, workers=1, run_at_fit_end=False)
+    callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=10, workers=0, run_at_fit_end=False)
     trainer = Trainer(accelerator="cpu", max_epochs=1, limit_train_batches=2, logger=TensorBoardLogger(tmp_path, name="tb"),
                       enable_checkpointing=False, enable_progress_bar=False, callbacks=[callback])
     trainer.fit(policy, datamodule=datamodule(small_store_dir))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 
 import pytest
@@ -48,18 +47,20 @@ def test_crafted_files_are_refused_by_every_loader_and_run_nothing(evil):
     assert not marker.exists()
 
 
-def test_eval_and_fit_clis_refuse_crafted_files_and_run_nothing(evil, small_store_dir, tmp_path):
+def test_eval_and_fit_clis_refuse_crafted_files_and_run_nothing(evil, small_store_dir, tmp_path, capsys, monkeypatch):
+    from lift3dvla.cli import main
+
     checkpoint, export, marker = evil
-    eval_cmd = [sys.executable, "-m", "lift3dvla.cli", "eval", "--ckpt", str(checkpoint), "--tasks", "reach", "--out", str(tmp_path / "e.json")]
-    result = subprocess.run(eval_cmd, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 2 and "could run code: refused" in result.stderr, result.stderr[-2000:]
-    fit_cmd = [sys.executable, "-m", "lift3dvla.cli", "fit", "--model", "lift3dvla.training.SingleTaskPolicy",
-               "--model.init_args.encoder_path", str(export), "--data", "lift3dvla.data.ActionChunkDataModule",
-               "--data.init_args.data_dir", str(small_store_dir), "--data.init_args.tasks", "reach",
-               "--trainer.max_steps", "1", "--trainer.default_root_dir", str(tmp_path / "fit")]
-    result = subprocess.run(fit_cmd, capture_output=True, text=True, timeout=300)
-    last = result.stderr.strip().splitlines()[-1]
-    assert result.returncode == 2 and last.startswith("lift3dvla fit: encoder file") and "could run code: refused" in last, result.stderr[-2000:]
+    with pytest.raises(SystemExit) as exit_:  # eval's argument parser exits itself
+        main(["eval", "--ckpt", str(checkpoint), "--tasks", "reach", "--out", str(tmp_path / "e.json")])
+    assert exit_.value.code == 2
+    assert "could run code: refused" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["lift3dvla"])  # LightningCLI warns when given args beside pytest's argv
+    code = main(["fit", "--model", "lift3dvla.training.SingleTaskPolicy", "--model.init_args.encoder_path", str(export),
+                 "--data", "lift3dvla.data.ActionChunkDataModule", "--data.init_args.data_dir", str(small_store_dir),
+                 "--data.init_args.tasks", "reach", "--trainer.max_steps", "1", "--trainer.default_root_dir", str(tmp_path / "fit")])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2 and last.startswith("lift3dvla fit: encoder file") and "could run code: refused" in last, last
     assert not marker.exists() and not (tmp_path / "e.json").exists()
 
 

@@ -4,7 +4,6 @@ loading, and multi-task training with rollouts on real MetaWorld stores."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -192,7 +191,7 @@ def test_instruction_longer_than_the_context_fails_before_training(two_task_dir,
 def test_multitask_fit_logs_rollouts_per_task_and_reloads(two_task_dir, tmp_path):
     torch.manual_seed(0)
     vla = tiny_vla()
-    callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=8, workers=1, run_at_fit_end=False)
+    callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=8, workers=0, run_at_fit_end=False)
     trainer = Trainer(accelerator="cpu", max_epochs=1, limit_train_batches=4, log_every_n_steps=1, logger=TensorBoardLogger(tmp_path, name="tb"),
                       enable_checkpointing=False, enable_progress_bar=False, callbacks=[callback])
     trainer.fit(vla, datamodule=datamodule(two_task_dir))
@@ -210,26 +209,26 @@ def test_multitask_fit_logs_rollouts_per_task_and_reloads(two_task_dir, tmp_path
     torch.testing.assert_close(loaded.predict_action_chunk(batch), vla.policy.predict_action_chunk(batch))
 
 
-def test_vla_cpu_config_trains_and_evaluates_through_the_cli(two_task_dir, tmp_path):
+def test_vla_cpu_config_trains_and_evaluates_through_the_cli(two_task_dir, tmp_path, capsys, monkeypatch):
+    from lift3dvla.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["lift3dvla"])  # LightningCLI warns when given args beside pytest's argv
     config = yaml.safe_load((ROOT / "configs/policy/vla-cpu.yaml").read_text())
     rollout = config["trainer"]["callbacks"][0]["init_args"]
-    rollout.update(episodes=1, max_steps=5, workers=1)
+    rollout.update(episodes=1, max_steps=5, workers=0)
     (tmp_path / "vla.yaml").write_text(yaml.safe_dump(config))
     encoder = tmp_path / "encoder.pt"
     tiny_encoder().save_export(encoder)
-    run = [sys.executable, "-m", "lift3dvla.cli"]
-    fit = [*run, "fit", "-c", str(tmp_path / "vla.yaml"), f"--model.init_args.encoder_path={encoder}",
-           "--model.init_args.llm.layers=2", "--model.init_args.llm.width=64", "--model.init_args.action_layers.count=1",
-           f"--data.init_args.data_dir={two_task_dir}", f"--data.init_args.tasks={','.join(TASKS)}",
-           "--data.init_args.num_points=64", "--data.init_args.num_workers=0", "--data.init_args.val_episodes=0",
-           "--trainer.max_steps=2", "--trainer.enable_progress_bar=false"]
-    result = subprocess.run(fit, cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
+    assert main(["fit", "-c", str(tmp_path / "vla.yaml"), f"--model.init_args.encoder_path={encoder}",
+                 "--model.init_args.llm.layers=2", "--model.init_args.llm.width=64", "--model.init_args.action_layers.count=1",
+                 f"--data.init_args.data_dir={two_task_dir}", f"--data.init_args.tasks={','.join(TASKS)}",
+                 "--data.init_args.num_points=64", "--data.init_args.num_workers=0", "--data.init_args.val_episodes=0",
+                 "--trainer.max_steps=2", "--trainer.enable_progress_bar=false"]) == 0, capsys.readouterr().err[-3000:]
     ckpt = tmp_path / "runs/policy-vla-cpu/version_0/checkpoints/last.ckpt"
     out = tmp_path / "eval.json"
-    result = subprocess.run([*run, "eval", "--ckpt", str(ckpt), "--episodes", "1", "--seeds", "0,1", "--max-steps", "5",
-                             "--workers", "0", "--out", str(out), "--no-progress"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
+    assert main(["eval", "--ckpt", str(ckpt), "--episodes", "1", "--seeds", "0,1", "--max-steps", "5", "--workers", "0",
+                 "--out", str(out), "--no-progress"]) == 0, capsys.readouterr().err[-3000:]
     report = json.loads(out.read_text())
     assert set(report["per_task"]) == set(TASKS) and len(report["per_episode"]) == 4
 

@@ -57,6 +57,7 @@ def format1(small_store_dir, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow  # trains with the old code in a subprocess; in make test: the hand-built file below
 @pytest.mark.parametrize("name, cls", [("mlp", MLPPolicy), ("vla", VLAPolicy)])
 def test_format1_checkpoints_load_act_as_they_did_and_resume(format1, name, cls, small_store_dir, tmp_path):
     path = format1 / f"{name}.ckpt"
@@ -83,6 +84,7 @@ def test_format1_checkpoints_load_act_as_they_did_and_resume(format1, name, cls,
     assert all(torch.equal(value, resumed[key]) for key, value in policy.state_dict().items())
 
 
+@pytest.mark.slow
 def test_a_format1_checkpoint_evaluates(format1):
     results = evaluate(str(format1 / "mlp.ckpt"), ["reach"], [0], 1, workers=0, max_steps=3, progress=False)
     assert [(r.task, r.steps, r.error) for r in results] == [("reach", 3, None)]

@@ -398,6 +398,7 @@ def load_example():
     return module
 
 
+@pytest.mark.slow  # the worked example end to end: import, then both stages' fits
 def test_worked_example_matches_collect_and_trains(tmp_path, capsys):
     from lightning.pytorch import Trainer
 

@@ -40,7 +40,7 @@ def datamodule(store_dir, task: str = "reach", **kwargs) -> ActionChunkDataModul
 @pytest.fixture(scope="module")
 def button_store_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("button")
-    collect(CollectConfig(tasks=(TASK,), episodes=3, out=str(out), num_points=256, rgb=False))
+    collect(CollectConfig(tasks=(TASK,), episodes=3, out=str(out), num_points=128, rgb=False))
     return out
 
 
@@ -50,9 +50,9 @@ def trained(button_store_dir, tmp_path_factory):
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("policy")
     module = SingleTaskPolicy(horizon=2, execute_steps=1, lr=3e-3, **DIMS)
-    trainer = Trainer(accelerator="cpu", max_steps=400, logger=False, enable_checkpointing=False,
+    trainer = Trainer(accelerator="cpu", max_steps=250, logger=False, enable_checkpointing=False,
                       enable_progress_bar=False, enable_model_summary=False, default_root_dir=out)
-    trainer.fit(module, datamodule=datamodule(button_store_dir, TASK, num_points=256))
+    trainer.fit(module, datamodule=datamodule(button_store_dir, TASK, num_points=128))
     path = out / "policy.ckpt"
     trainer.save_checkpoint(path)
     return module.policy.eval(), path

@@ -67,6 +67,12 @@ def open_storage(url: str, heartbeat: int = 30, create: bool = True) -> optuna.s
     else:
         engine_kwargs = {"pool_pre_ping": True, "connect_args": {"connect_timeout": 10}}
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeats, stable in use
+    if backend == "postgresql":  # a server that is not there fails at once, not after the retries below
+        try:
+            with sqlalchemy.create_engine(url, **engine_kwargs).connect():
+                pass
+        except (sqlalchemy.exc.SQLAlchemyError, ImportError) as error:
+            raise _unreachable(url, error) from None
     for attempt in range(3):
         try:
             return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat,
@@ -78,8 +84,11 @@ def open_storage(url: str, heartbeat: int = 30, create: bool = True) -> optuna.s
         except ImportError as error:
             failure = error
             break
-    reason = first_line(getattr(failure, "orig", None) or failure)
-    raise SweepError(f"cannot reach the storage {redact(url)}: {reason}")
+    raise _unreachable(url, failure)
+
+
+def _unreachable(url: str, error: Exception) -> SweepError:
+    return SweepError(f"cannot reach the storage {redact(url)}: {first_line(getattr(error, 'orig', None) or error)}")
 
 
 @contextlib.contextmanager

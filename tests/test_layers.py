@@ -13,9 +13,7 @@ LAYERS = {"errors": 0, "geometry": 1, "envs": 2, "data": 3, "models": 4, "polici
           "evaluation": 7, "parsing": 8, "sweeps": 9, "cli": 10}
 # Imports against the order that are known and wait for their own change; each must still exist (a
 # mended one fails here until it is taken off the list).
-KNOWN = {
-    ("callbacks", "sweeps"): "callbacks/optuna_pruning.py reads sweeps.stages.STORAGE_ENV and sweeps.storage.build_pruner",
-}
+KNOWN: dict[tuple[str, str], str] = {}
 
 
 def _imports() -> dict[tuple[str, str], list[str]]:

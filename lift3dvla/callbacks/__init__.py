@@ -7,13 +7,4 @@ from lift3dvla.callbacks.probe import FeatureProbe
 from lift3dvla.callbacks.rollout import RolloutEvaluation
 from lift3dvla.callbacks.throughput import Throughput
 
-__all__ = ["EncoderExport", "FeatureProbe", "OptunaPruning", "PointCloudViews", "PreciseBatchNorm", "RolloutEvaluation", "Throughput"]
-
-
-def __getattr__(name: str):
-    # Imported on demand: only sweep trials need Optuna (``--trainer.callbacks+=lift3dvla.callbacks.OptunaPruning``).
-    if name == "OptunaPruning":
-        from lift3dvla.callbacks.optuna_pruning import OptunaPruning
-
-        return OptunaPruning
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = ["EncoderExport", "FeatureProbe", "PointCloudViews", "PreciseBatchNorm", "RolloutEvaluation", "Throughput"]

@@ -17,7 +17,7 @@ from typing import Any, Callable
 from lift3dvla.sweeps.spec import Point, Sweep
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
-PRUNING_CALLBACK = "lift3dvla.callbacks.OptunaPruning"
+PRUNING_CALLBACK = "lift3dvla.sweeps.pruning.OptunaPruning"
 RUNNER_EVAL = ("ckpt", "out", "no-progress")  # eval options the runner sets itself
 STORAGE_ENV = "LIFT3DVLA_SWEEP_STORAGE"
 

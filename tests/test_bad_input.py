@@ -147,10 +147,7 @@ def test_bad_input_gets_one_line_naming_it(argv, code, phrase, files, tmp_path, 
     monkeypatch.delenv("LIFT3DVLA_DEBUG", raising=False)
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])  # LightningCLI warns when given args beside pytest's argv
     argv = [arg.format(tmp=tmp_path, **files) for arg in argv]
-    try:
-        got = main(argv)
-    except SystemExit as exit_:  # a parser's own exit
-        got = exit_.code
+    got = main(argv)
     captured = capsys.readouterr()
     err = [line for line in captured.err.strip().splitlines() if line.strip()]
     assert got == code, err[-3:]

@@ -38,10 +38,7 @@ def test_condensed_parse_error_names_the_innermost_field():
 def test_fit_refuses_bad_settings_in_one_line(args, phrase, small_store_dir, capsys, monkeypatch):
     monkeypatch.delenv("LIFT3DVLA_DEBUG", raising=False)
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])  # LightningCLI warns when given args beside pytest's argv
-    try:
-        code = main([*on_store(small_store_dir), *args])
-    except SystemExit as exit_:  # the argument parser exits itself
-        code = exit_.code
+    code = main([*on_store(small_store_dir), *args])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err and err[-1].startswith(phrase), err[-3:]
     assert "Traceback" not in "\n".join(err) and len(err) <= 2, err
@@ -55,11 +52,7 @@ def test_debug_shows_the_traceback(small_store_dir, monkeypatch):
 
 
 def _eval(args: list[str], capsys) -> tuple[int, list[str]]:
-    try:
-        code = main(["eval", *args])
-    except SystemExit as exit_:  # argparse's parser.error
-        code = exit_.code
-    return code, capsys.readouterr().err.strip().splitlines()
+    return main(["eval", *args]), capsys.readouterr().err.strip().splitlines()
 
 
 def test_eval_refuses_an_out_it_could_not_write_before_any_rollout(reach_policy, tmp_path, capsys):

@@ -55,26 +55,21 @@ def copy_store(src: Path, dst_dir: Path) -> Path:
 
 
 def test_unknown_task_lists_valid_names(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        cli(["collect", "--tasks", "reach,open-drawer", "--episodes", "1", "--out", str(tmp_path / "x")])
-    assert exit_info.value.code == 2
+    assert cli(["collect", "--tasks", "reach,open-drawer", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "--tasks" in err and "open-drawer" in err and "drawer-open" in err and "paper13" in err
     assert not (tmp_path / "x").exists()
 
 
 def test_zero_episodes_names_the_flag(tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        cli(["collect", "--episodes", "0", "--out", str(tmp_path / "x"), *SMALL_FLAGS])
+    assert cli(["collect", "--episodes", "0", "--out", str(tmp_path / "x"), *SMALL_FLAGS]) == 2
     assert "--episodes must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_bad_crop_flags(tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "0,0", *SMALL_FLAGS])
+    assert cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "0,0", *SMALL_FLAGS]) == 2
     assert "--crop-min" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "0,0,1", "--crop-max", "1,1,0", *SMALL_FLAGS])
+    assert cli(["collect", "--episodes", "1", "--out", str(tmp_path), "--crop-min", "0,0,1", "--crop-max", "1,1,0", *SMALL_FLAGS]) == 2
     assert "--crop-min" in capsys.readouterr().err
 
 

@@ -140,10 +140,7 @@ def bad_import_files(folder: Path) -> dict[str, str]:
 
 
 def run(argv: list[str], capsys) -> tuple[int, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exit_:
-        code = exit_.code
+    code = main(argv)
     captured = capsys.readouterr()
     return code, captured.err + captured.out
 

@@ -149,13 +149,10 @@ def test_a_dead_rollout_worker_is_reported_and_the_rest_go_on(trained, tmp_path,
 
 
 def eval_cli(*args: str) -> int:
-    """``lift3dvla eval ...`` in this process: its exit code (the argument parser exits itself)."""
+    """``lift3dvla eval ...`` in this process: its exit code."""
     from lift3dvla.cli import main
 
-    try:
-        return main(["eval", *args])
-    except SystemExit as exit_:
-        return exit_.code
+    return main(["eval", *args])
 
 
 def test_eval_cli_writes_the_documented_json(trained, tmp_path, capsys):

@@ -150,10 +150,7 @@ def test_merging_stage1_lora_keeps_its_function_and_each_adapter_weight_counts(t
 # --- the chains, through the command line -------------------------------------------------------
 
 def _run(argv: list[str]) -> None:
-    try:
-        code = main(argv)
-    except SystemExit as exit_:
-        code = exit_.code
+    code = main(argv)
     assert code == 0, f"lift3dvla {' '.join(argv)} exited {code}"
 
 

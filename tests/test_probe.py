@@ -62,9 +62,7 @@ def store_without_env_state(small_store, out) -> DemoStore:
 
 def test_bad_probe_input_is_refused_before_work(small_store, small_store_dir, tmp_path, capsys):
     def refused(*args: str) -> str:
-        with pytest.raises(SystemExit) as exit_info:
-            cli(["probe", "--encoder", "fresh", *args])
-        assert exit_info.value.code == 2
+        assert cli(["probe", "--encoder", "fresh", *args]) == 2
         return capsys.readouterr().err
 
     data = ["--data-dir", str(small_store_dir)]

@@ -51,9 +51,7 @@ def test_eval_and_fit_clis_refuse_crafted_files_and_run_nothing(evil, small_stor
     from lift3dvla.cli import main
 
     checkpoint, export, marker = evil
-    with pytest.raises(SystemExit) as exit_:  # eval's argument parser exits itself
-        main(["eval", "--ckpt", str(checkpoint), "--tasks", "reach", "--out", str(tmp_path / "e.json")])
-    assert exit_.value.code == 2
+    assert main(["eval", "--ckpt", str(checkpoint), "--tasks", "reach", "--out", str(tmp_path / "e.json")]) == 2
     assert "could run code: refused" in capsys.readouterr().err
     monkeypatch.setattr(sys, "argv", ["lift3dvla"])  # LightningCLI warns when given args beside pytest's argv
     code = main(["fit", "--model", "lift3dvla.training.SingleTaskPolicy", "--model.init_args.encoder_path", str(export),

@@ -111,8 +111,6 @@ def stages_in_process(monkeypatch):
             print("$ lift3dvla " + " ".join(args), flush=True)
             try:
                 code = cli_main(list(args))
-            except SystemExit as exit:
-                code = exit.code if isinstance(exit.code, int) else 1
             except Exception:  # what ends the subprocess: its traceback, then status 1
                 traceback.print_exc(file=out)
                 code = 1

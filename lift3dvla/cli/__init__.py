@@ -39,7 +39,18 @@ commands:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """Run ``lift3dvla <argv>``; its exit code, also where a parser exits itself (``--help``, a bad
+    option), so callers in Python (the tests, ``scripts/import_example.py``) read one code either way."""
+    try:
+        return _run(list(sys.argv[1:] if argv is None else argv))
+    except SystemExit as exit_:
+        if exit_.code is None or isinstance(exit_.code, int):
+            return exit_.code or 0
+        print(exit_.code, file=sys.stderr)  # sys.exit("message"): the interpreter prints it and exits 1
+        return 1
+
+
+def _run(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if argv else 2

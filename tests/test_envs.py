@@ -183,20 +183,14 @@ def test_depth_crop_equals_cropping_every_lifted_pixel(reach_env):
         np.testing.assert_allclose(points, everything[inside].numpy(), atol=1e-6)
 
 
-def test_fast_fps_picks_the_same_points_as_geometry_fps(reach_env):
+def test_fast_fps_picks_the_same_sequence_as_geometry_fps(reach_env):
+    # A rendered frame's cloud is a depth grid: many exactly equal distances, so this checks the tie order.
     obs, _ = reach_env.reset(seed=2)
     frame = reach_env.camera.render(reach_env.metaworld_env.data, rgb=False)
     points = torch.from_numpy(frame.points)
     inside = points[crop_mask(points, *DEFAULT_CROP_BOX)]
-    fast = farthest_point_indices(inside.numpy(), 256)
-    reference = farthest_point_sample(inside[None], 256)[0].numpy()
-    assert fast[0] == reference[0] == 0
-    assert set(fast.tolist()) == set(reference.tolist())  # the order of exact ties may differ
-    # Random clouds have no ties: the very same sequence (approximate FPS variants fail this).
-    cloud = np.random.default_rng(0).uniform(-1, 1, (3000, 3)).astype(np.float32)
-    np.testing.assert_array_equal(
-        farthest_point_indices(cloud, 300), farthest_point_sample(torch.from_numpy(cloud)[None], 300)[0].numpy()
-    )
+    reference = farthest_point_sample(inside[None], 1024)[0].numpy()
+    np.testing.assert_array_equal(farthest_point_indices(inside.numpy(), 1024), reference)
 
 
 def test_sample_cloud_repeats_and_errors():

@@ -21,6 +21,7 @@ from lift3dvla.geometry import (
     resample_indices,
     transform_points,
 )
+from lift3dvla.geometry.cloud_fps import farthest_point_indices as cloud_farthest_point_indices
 
 
 def brute_force_fps(points: np.ndarray, m: int, start: int = 0) -> list[int]:
@@ -74,6 +75,42 @@ def test_fps_random_start_and_errors():
     bad[0, 3, 1] = float("nan")
     with pytest.raises(ValueError, match="NaN or inf"):
         farthest_point_sample(bad, 5)
+
+
+def fps_test_clouds() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    blobs = [rng.normal(centre, scale, (n, 3)) for centre, scale, n in (((0, 0, 0), 0.01, 1500), ((1, 0, 0), 0.2, 500), ((0, 2, 1), 0.05, 40))]
+    lattice = np.stack(np.meshgrid(*[np.arange(12)] * 3, indexing="ij"), -1).reshape(-1, 3)  # equal distances everywhere
+    return {
+        "uniform": rng.uniform(-1, 1, (3000, 3)),
+        "blobs of very different density": np.concatenate(blobs),
+        "lattice (exact ties)": lattice * 0.01,
+        "repeated points": np.repeat(rng.uniform(size=(400, 3)), 3, axis=0),
+        "one point many times": np.zeros((300, 3)),
+        "a flat sheet": np.c_[rng.uniform(size=(2000, 2)), np.zeros(2000)],
+    }
+
+
+@pytest.mark.parametrize("name", list(fps_test_clouds()))
+def test_cloud_fps_picks_the_sequence_of_farthest_point_sample(name):
+    cloud = fps_test_clouds()[name].astype(np.float32)
+    for num_samples, start in ((len(cloud) // 3, 0), (len(cloud), 7)):
+        reference = farthest_point_sample(torch.from_numpy(cloud)[None], num_samples, start_index=start)[0].numpy()
+        np.testing.assert_array_equal(cloud_farthest_point_indices(cloud, num_samples, start), reference)
+
+
+def test_cloud_fps_matches_brute_force_and_refuses_bad_input():
+    cloud = np.random.default_rng(4).normal(size=(80, 3))
+    assert cloud_farthest_point_indices(cloud, 15).tolist() == brute_force_fps(cloud.astype(np.float32), 15)
+    with pytest.raises(ValueError, match="num_samples"):
+        cloud_farthest_point_indices(cloud, 81)
+    with pytest.raises(ValueError, match="start_index"):
+        cloud_farthest_point_indices(cloud, 5, start_index=80)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        cloud_farthest_point_indices(cloud[:, :2], 5)
+    cloud[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        cloud_farthest_point_indices(cloud, 5)
 
 
 def test_knn_matches_brute_force():

@@ -46,7 +46,7 @@ from lift3dvla.envs.tasks import instruction, resolve_tasks
 # (task, kept, rejected, frames recorded in this run, seconds in this run)
 ProgressFn = Callable[[str, int, int, int, float], None]
 
-_VERSIONED_PACKAGES = ("lift3dvla", "metaworld", "mujoco", "gymnasium", "zarr", "numcodecs", "numpy", "torch", "fpsample")
+_VERSIONED_PACKAGES = ("lift3dvla", "metaworld", "mujoco", "gymnasium", "zarr", "numcodecs", "numpy", "torch", "numba")
 
 
 class ConfigError(ValueError):

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import fpsample
 import numpy as np
 import torch
 
 from lift3dvla.geometry import crop_mask, depth_to_world_points, resample_indices
+from lift3dvla.geometry.cloud_fps import farthest_point_indices
 from lift3dvla.geometry.workspace import METAWORLD_WORKSPACE
 
 # The crop box (world frame, metres) of the environments, the collector and the CLI: MetaWorld's
@@ -67,22 +67,6 @@ def camera_rays(intrinsics: np.ndarray, camera_to_world: np.ndarray, height: int
 def check_crop_box(crop_min, crop_max) -> None:
     """Raise ValueError unless the box is two xyz triples with min < max on every axis."""
     crop_mask(torch.zeros(0, 3), crop_min, crop_max)
-
-
-def farthest_point_indices(points: np.ndarray, num_samples: int) -> np.ndarray:
-    """Farthest point sampling of one cloud, starting from point 0. points: (N, 3), N >= num_samples
-    -> (num_samples,) int64 distinct indices.
-
-    The same exact algorithm as ``lift3dvla.geometry.farthest_point_sample`` (tests check both pick the
-    same points), run by fpsample's compiled vanilla FPS, several times faster than the torch loop on
-    one cloud of thousands of points. (fpsample's bucket / kd-tree variants are faster still but do
-    not return the exact FPS set.)
-    """
-    n = points.shape[0]
-    if not 1 <= num_samples <= n:
-        raise ValueError(f"num_samples must be in [1, N={n}] (the cloud's point count), got {num_samples}")
-    pts = np.ascontiguousarray(points, dtype=np.float32)
-    return fpsample.fps_sampling(pts, num_samples, start_idx=0).astype(np.int64)
 
 
 def resample_cloud(inside: np.ndarray, num_points: int, colors: np.ndarray | None, crop_min, crop_max) -> CloudSample:

@@ -1,4 +1,5 @@
-"""Geometry and encoder speed on CPU: FPS, kNN, per-group Chamfer vs one naive Chamfer, encoder step.
+"""Geometry and encoder speed on CPU: FPS (cloud by cloud, against the batched torch loop of the
+accelerators), kNN, per-group Chamfer vs one naive Chamfer, encoder step.
 
 Shares are measured against the encoder's own forward+backward in the same run (noisy machines).
 Usage: python benchmarks/geometry.py [--batch 32] [--repeats 10]
@@ -16,6 +17,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import median_ms, report  # noqa: E402
 
 from lift3dvla.geometry import chamfer_l2, farthest_point_sample, gather_points, knn_group  # noqa: E402
+from lift3dvla.geometry.sampling import farthest_point_sample_loop  # noqa: E402
 from lift3dvla.models import DEFAULT_WORKSPACE, LiftedPointEncoder  # noqa: E402
 
 
@@ -60,6 +62,7 @@ def main() -> None:
         "batch": args.batch,
         "threads": torch.get_num_threads(),
         "fps_ms": median_ms(lambda: farthest_point_sample(points, groups), r),
+        "fps_torch_loop_ms": median_ms(lambda: farthest_point_sample_loop(points, groups, torch.zeros(args.batch, dtype=torch.long)), r),
         "knn_ms": median_ms(lambda: knn_group(points, centers, k), r),
         "chamfer_group_ms": median_ms(chamfer_group, r),
         "chamfer_naive_ms": median_ms(chamfer_naive, max(2, r // 5), warmup=1),

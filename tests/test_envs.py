@@ -30,7 +30,8 @@ from lift3dvla.envs import (
 )
 from lift3dvla.envs.pointcloud import DepthCrop, farthest_point_indices
 from lift3dvla.envs.scripted import record_demonstration, scripted_policy
-from lift3dvla.geometry import crop_mask, depth_to_world_points, farthest_point_sample
+from lift3dvla.geometry import crop_mask, depth_to_world_points
+from lift3dvla.geometry.sampling import farthest_point_sample_loop
 
 
 def rollout(env: MetaWorldPointCloudEnv, seed: int, steps: int) -> list[dict]:
@@ -189,7 +190,7 @@ def test_fast_fps_picks_the_same_sequence_as_geometry_fps(reach_env):
     frame = reach_env.camera.render(reach_env.metaworld_env.data, rgb=False)
     points = torch.from_numpy(frame.points)
     inside = points[crop_mask(points, *DEFAULT_CROP_BOX)]
-    reference = farthest_point_sample(inside[None], 1024)[0].numpy()
+    reference = farthest_point_sample_loop(inside[None], 1024, torch.zeros(1, dtype=torch.long))[0].numpy()
     np.testing.assert_array_equal(farthest_point_indices(inside.numpy(), 1024), reference)
 
 

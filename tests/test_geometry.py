@@ -22,6 +22,7 @@ from lift3dvla.geometry import (
     transform_points,
 )
 from lift3dvla.geometry.cloud_fps import farthest_point_indices as cloud_farthest_point_indices
+from lift3dvla.geometry.sampling import farthest_point_sample_loop
 
 
 def brute_force_fps(points: np.ndarray, m: int, start: int = 0) -> list[int]:
@@ -95,8 +96,15 @@ def fps_test_clouds() -> dict[str, np.ndarray]:
 def test_cloud_fps_picks_the_sequence_of_farthest_point_sample(name):
     cloud = fps_test_clouds()[name].astype(np.float32)
     for num_samples, start in ((len(cloud) // 3, 0), (len(cloud), 7)):
-        reference = farthest_point_sample(torch.from_numpy(cloud)[None], num_samples, start_index=start)[0].numpy()
+        reference = farthest_point_sample_loop(torch.from_numpy(cloud)[None], num_samples, torch.tensor([start]))[0].numpy()
         np.testing.assert_array_equal(cloud_farthest_point_indices(cloud, num_samples, start), reference)
+
+
+def test_cpu_fps_is_the_batched_loop_also_from_random_starts():
+    clouds = torch.from_numpy(np.stack([fps_test_clouds()[name][:1000] for name in ("uniform", "blobs of very different density")]).astype(np.float32))
+    starts = torch.randint(0, 1000, (2,), generator=torch.Generator().manual_seed(5))
+    index = farthest_point_sample(clouds, 64, start_index=None, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(index, farthest_point_sample_loop(clouds, 64, starts))
 
 
 def test_cloud_fps_matches_brute_force_and_refuses_bad_input():

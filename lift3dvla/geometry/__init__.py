@@ -1,4 +1,4 @@
-"""Pure, batched point-cloud geometry (torch; CPU and CUDA). Shapes are in each docstring."""
+"""Pure, batched point-cloud geometry (torch; CPU and CUDA; FPS on CPUs runs cloud by cloud in numba). Shapes are in each docstring."""
 
 from lift3dvla.geometry.camera import (
     camera_intrinsics,

@@ -1,4 +1,5 @@
-"""Exact farthest point sampling of one large cloud (numpy in, numpy out), pruned by a grid of cells.
+"""Exact farthest point sampling of one cloud (numpy in, numpy out), pruned by a grid of cells: the
+CPU path of ``farthest_point_sample`` (the tokenizer, cloud by cloud) and of collection and import.
 
 Vanilla FPS updates every point's distance to the picked set at every pick: k * N updates (1024 picks
 from the ~7500 cropped points of a MetaWorld frame: 7.7 M). After the first picks most points are far
@@ -6,11 +7,13 @@ closer to the set than to the newest pick, so their distance cannot change. The 
 into cells of about 32 points with their bounding boxes; a cell is skipped when the box's lower bound
 on the squared distance to the new pick exceeds the largest distance held in the cell, with a margin of
 1e-6 relative, far above float32 rounding of the three-term sum (~3e-7). Every distance that can
-change is updated with the same float32 arithmetic as ``lift3dvla.geometry.farthest_point_sample``,
+change is updated with the same float32 arithmetic as the batched torch loop
+(``lift3dvla.geometry.sampling.farthest_point_sample_loop``, the accelerators' path),
 and the next pick is the largest distance with ties to the lowest index (torch's ``argmax``), so both
 return the same sequence, exact ties and repeated points included (tests check it on rendered frames,
-random clouds and clouds of duplicates). On a MetaWorld frame: ~1.6 ms against ~19 ms for fpsample's
-vanilla FPS (``benchmarks/collect.py``).
+random clouds and clouds of duplicates). On a MetaWorld frame (1024 of ~7500 points): ~1.6 ms
+against ~19 ms for fpsample's vanilla FPS (``benchmarks/collect.py``); the tokenizer's 128 of 1024
+for a batch of 32: ~8 ms against ~27 ms for the batched torch loop (``benchmarks/geometry.py``).
 """
 
 from __future__ import annotations

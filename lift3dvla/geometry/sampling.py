@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from lift3dvla.geometry.checks import check_points
+from lift3dvla.geometry.cloud_fps import farthest_point_indices as cloud_fps
 
 
 def gather_points(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -42,18 +44,30 @@ def farthest_point_sample(
         raise ValueError(f"start_index must be in [0, {n}) or None, got {start_index}")
     device = points.device
     pts = points.detach().float()
-    index = torch.empty(batch, num_samples, dtype=torch.long, device=device)
     if start_index is None:
-        farthest = torch.randint(0, n, (batch,), device=device, generator=generator)
+        starts = torch.randint(0, n, (batch,), device=device, generator=generator)
     else:
-        farthest = torch.full((batch,), start_index, dtype=torch.long, device=device)
+        starts = torch.full((batch,), start_index, dtype=torch.long, device=device)
+    if device.type == "cpu" and batch > 0:  # the grid-pruned loop cloud by cloud: the same sequence, faster
+        clouds = pts.numpy()
+        return torch.from_numpy(np.stack([cloud_fps(cloud, num_samples, int(s)) for cloud, s in zip(clouds, starts.tolist())]))
+    return farthest_point_sample_loop(pts, num_samples, starts)
+
+
+def farthest_point_sample_loop(points: torch.Tensor, num_samples: int, starts: torch.Tensor) -> torch.Tensor:
+    """``farthest_point_sample`` as one batched torch loop (the accelerators' path). points: (B, N, 3)
+    float32, starts: (B,) long first indices -> (B, num_samples)."""
+    batch, n, _ = points.shape
+    device = points.device
+    index = torch.empty(batch, num_samples, dtype=torch.long, device=device)
+    farthest = starts
     min_dist = torch.full((batch, n), float("inf"), device=device)
     rows = torch.arange(batch, device=device)
     for i in range(num_samples):
         index[:, i] = farthest
-        latest = pts[rows, farthest].unsqueeze(1)  # B 1 3
+        latest = points[rows, farthest].unsqueeze(1)  # B 1 3
         # In-place ops: at B=32, N=1024 this loop is bound by allocations, not arithmetic.
-        torch.minimum(min_dist, torch.sub(pts, latest).square_().sum(-1), out=min_dist)
+        torch.minimum(min_dist, torch.sub(points, latest).square_().sum(-1), out=min_dist)
         min_dist[rows, farthest] = -1.0  # never pick a point twice, even among duplicates
         farthest = min_dist.argmax(-1)
     return index

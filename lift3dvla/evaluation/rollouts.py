@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import concurrent.futures as futures
 import logging
-import math
 import multiprocessing as mp
 import statistics
 import traceback
@@ -19,6 +18,7 @@ from concurrent.futures.process import BrokenProcessPool
 from tqdm.auto import tqdm
 
 from lift3dvla.evaluation.episodes import PHASES, EpisodeResult, evaluation_seeds, run_episode
+from lift3dvla.evaluation.intervals import wilson_interval
 
 log = logging.getLogger(__name__)
 
@@ -138,18 +138,6 @@ def _retry_or_fail(job: tuple, tries: int, pending: list, done) -> None:
         pending.append((job, 1))
     else:
         done(EpisodeResult(task, seed, False, None, 0.0, 0, error="the rollout worker process died (crashed twice)"))
-
-
-def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a binomial rate (95% at z = 1.96): the rates p whose score test
-    |successes / trials - p| <= z sqrt(p (1 - p) / trials) does not reject. Unlike the normal interval
-    it stays inside [0, 1] and is not empty at 0 or ``trials`` successes."""
-    if trials < 1 or not 0 <= successes <= trials:
-        raise ValueError(f"need 0 <= successes <= trials and trials >= 1, got {successes} of {trials}")
-    rate, z2 = successes / trials, z * z
-    centre = (rate + z2 / (2 * trials)) / (1 + z2 / trials)
-    half = z / (1 + z2 / trials) * math.sqrt(rate * (1 - rate) / trials + z2 / (4 * trials * trials))
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def summarize(results: list[EpisodeResult], seeds: list[int], episodes: int) -> dict:

@@ -2,7 +2,10 @@
 # the lifted encoder without GC-MAE), 2ML + the static or the dynamic GC-MAE branch, full GC-MAE.
 # The paper's "2ML + RGB/depth reconstruction" row (83.8) has no counterpart here.
 # CPU: the from-scratch small ViT learns everything; paper: CLIP ViT-B/16 with LoRA (weights file below).
-#   lift3dvla sweep sweeps/components.yaml [--preset paper] [--dry-run]
+# Two levels: the screening probes the three GC-MAE objectives after pretraining (the RGB baseline and 2ML
+# have no pretraining to probe); the confirmation rolls out the screening's best, the paper's best
+# (full GC-MAE), the ends (the RGB baseline, full GC-MAE) and 2ML, the lifting without GC-MAE.
+#   lift3dvla sweep sweeps/components.yaml --level screening|confirmation [--preset paper] [--dry-run]
 description: RGB baseline, 2ML, 2ML + static, 2ML + dynamic, full GC-MAE
 preset: cpu
 presets:
@@ -16,7 +19,7 @@ presets:
     evaluate: {episodes: 25, seeds: [1, 2, 3], workers: 8}
     overrides:
       pretrain: {model.init_args.encoder.init_args.pretrained_path: /models/clip-vit-b16/open_clip_pytorch_model.bin}
-stages: [pretrain, finetune, evaluate]
+stages: [pretrain, finetune, evaluate]   # a trial's stages at the confirmation; the screening only pretrains
 space:
   component:
     choices:
@@ -51,7 +54,12 @@ space:
       2ml_dynamic: {pretrain: {model.init_args.objective: dynamic}}
       full_gcmae: {pretrain: {model.init_args.objective: full}}
 seeds: [0, 1, 2]
-objective: {metric: rollout/success_mean, direction: maximize}
+screening:     # pretraining alone (study <file stem>-<preset>-screen)
+  objective: {metric: probe/mean/object, direction: maximize}   # R^2 on held-out episodes
+confirmation:  # the stages above, on a few points (study <file stem>-<preset>-confirm)
+  objective: {metric: rollout/success_mean, direction: maximize}
+  evaluate: {episodes: 50, seeds: [1]}   # 50 rollouts per point and seed (seed 1: the fit's own rollouts use 0)
+  points: [best, paper, ends, 2ml]   # the screening's best, the paper's best, the grid's first and last, 2ML
 sampler: grid
 pruner: null
 plot: bars

@@ -5,9 +5,11 @@ phrase its one-line message must hold. Every row runs in-process and must fail b
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from test_import import bad_import_files
 
 from lift3dvla.cli import main
@@ -113,6 +115,14 @@ CATALOGUE = [  # (id, argv, exit code, phrase of the last stderr line)
     ("sweep-unknown-preset", [*SWEEP, "--preset", "gpu"], 2, "gpu"),
     ("sweep-unknown-point", [*SWEEP, "--points", "0.99"], 2, "0.99"),
     ("sweep-zero-workers", [*SWEEP, "--workers", "0"], 2, "--workers"),
+    ("sweep-unknown-level", [*SWEEP, "--level", "screen"], 2, "--level: invalid choice: 'screen' (choose from 'screening', 'confirmation')"),
+    ("sweep-two-levels-without-level", ["sweep", "sweeps/mask_ratio.yaml", "--storage", "sqlite:///{tmp}/optuna.db"], 2,
+     "give --level screening"),
+    ("sweep-level-of-a-one-level-file", ["sweep", "sweeps/layers_stride.yaml", "--dry-run", "--level", "screening"], 2,
+     "has no screening or confirmation section"),
+    ("sweep-confirmation-before-screening", ["sweep", "sweeps/mask_ratio.yaml", "--level", "confirmation", "--storage",
+                                             "sqlite:///{emptydb}"], 2, "screening study 'mask_ratio-cpu-screen'"),
+    ("sweep-screening-by-rollouts", ["sweep", "{rollout_screen}", "--dry-run"], 2, "screening.objective.metric must be a feature probe's R^2"),
     ("sweep-unknown-storage-scheme", ["sweep", "sweeps/mask_ratio.yaml", "--dry-run", "--storage", "mongodb://x/y"], 2, "mongodb"),
     # sweep-report
     ("report-missing-database", ["sweep-report", "s", "--storage", "sqlite:///{tmp}/nowhere/optuna.db"], 2, "no such database file"),
@@ -138,6 +148,10 @@ def files(small_store_dir, reach_policy, tmp_path_factory):
     optuna.create_study(storage=f"sqlite:///{out / 'empty.db'}", study_name="another")
     names = {"encoder": "encoder.pt", "text": "text.ckpt", "empty": "empty.ckpt", "random": "random.ckpt",
              "truncated": "truncated.ckpt", "emptydb": "empty.db"}
+    screen = yaml.safe_load((Path(__file__).resolve().parents[1] / "sweeps/mask_ratio.yaml").read_text())
+    screen["screening"]["objective"]["metric"] = "rollout/success_mean"
+    (out / "rollout_screen.yaml").write_text(yaml.safe_dump(screen))
+    names["rollout_screen"] = "rollout_screen.yaml"
     imports = bad_import_files(out)
     return {"store": str(small_store_dir), "policy": str(reach_policy), **{key: str(out / name) for key, name in names.items()}, **imports}
 

@@ -201,7 +201,7 @@ def test_a_smoke_sweep_reads_each_stage_smoke_file_after_every_override():
     from lift3dvla.sweeps import load_sweep
     from lift3dvla.sweeps.stages import eval_args, fit_args
 
-    sweep = smoke_sweep(load_sweep(str(ROOT / "sweeps/mask_ratio.yaml"), "paper"))
+    sweep = smoke_sweep(load_sweep(str(ROOT / "sweeps/mask_ratio.yaml"), "paper", level="confirmation"))
     point = sweep.grid_points()[0]
     args = fit_args(sweep, point, "pretrain", seed=0, save_dir="s", trial=0, trial_id=0, encoder=None)
     smoke_at = next(i for i, a in enumerate(args) if a.endswith("configs/smoke/tiny-gcmae.yaml"))
@@ -230,7 +230,7 @@ def test_sweep_dry_run_smoke_runs_one_paper_cell_to_eval(rgb_store_dir, tmp_path
     monkeypatch.chdir(ROOT)
     data = [f"--set={stage}.data.init_args.{key}={value}" for stage in ("pretrain", "finetune")
             for key, value in (("data_dir", rgb_store_dir), ("tasks", "button-press"))]
-    code = sweep_main([str(ROOT / "sweeps/mask_ratio.yaml"), "--preset", "paper", "--points", "0.6", "--seeds", "0",
+    code = sweep_main([str(ROOT / "sweeps/mask_ratio.yaml"), "--level", "confirmation", "--preset", "paper", "--points", "0.6", "--seeds", "0",
                        "--runs-dir", str(tmp_path), "--dry-run", "--smoke", *data])
     out = capsys.readouterr()
     assert code == 0, out.err

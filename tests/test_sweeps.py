@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import getpass
+import json
 import os
 import re
 import shutil
@@ -26,7 +27,7 @@ from optuna.trial import TrialState
 from lift3dvla.cli.sweep import main as sweep_main
 from lift3dvla.cli.sweep import report_main
 from lift3dvla.sweeps.storage import open_storage, open_study
-from lift3dvla.sweeps.spec import load_sweep
+from lift3dvla.sweeps.spec import load_sweep, sweep_levels
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP_FILES = sorted((ROOT / "sweeps").glob("*.yaml"))
@@ -139,14 +140,29 @@ def test_every_sweep_file_dry_runs(path, capsys, monkeypatch):
     _without_preflight(monkeypatch)
     assert sweep_main([str(path), "--dry-run"]) == 0
     out = capsys.readouterr().out
-    sweep = load_sweep(path)
-    assert f"study '{sweep.study}'" in out and "lift3dvla fit -c" in out
-    if sweep.sampler["name"] == "grid":
-        assert f"{len(sweep.grid_points()) * len(sweep.seeds)} trials" in out
+    assert "lift3dvla fit -c" in out
+    for level in sweep_levels(path) or [None]:  # a two-level file: both levels' trials
+        sweep = load_sweep(path, level=level)
+        assert f"study '{sweep.study}'" in out
+        if sweep.sampler["name"] == "grid" and level != "confirmation":
+            assert f"{len(sweep.grid_points()) * len(sweep.seeds)} trials" in out
+
+
+def test_two_level_files_screen_every_pretrained_point_and_confirm_by_rollouts():
+    for path in SWEEP_FILES:
+        if not sweep_levels(path):
+            continue
+        screen, confirm = (load_sweep(path, level=level) for level in ("screening", "confirmation"))
+        assert screen.study.endswith("-screen") and confirm.study.endswith("-confirm")
+        assert confirm.screening_study == screen.study and screen.metric.startswith("probe/")
+        assert {p.stages for p in screen.grid_points()} == {("pretrain",)}  # no rollouts at the screening
+        assert all("evaluate" in p.stages for p in confirm.grid_points()) and confirm.metric == "rollout/success_mean"
+        assert screen.seeds == confirm.seeds and len(screen.seeds) == 3 and confirm.evaluate["episodes"] == 50
+        assert screen.definition() != confirm.definition()
 
 
 def test_sweep_files_define_the_papers_grids():
-    grids = {p.stem: load_sweep(p) for p in SWEEP_FILES}
+    grids = {p.stem: load_sweep(p, level="confirmation" if sweep_levels(p) else None) for p in SWEEP_FILES}
     assert [p.label for p in grids["mask_ratio"].grid_points()] == ["0.2", "0.3", "0.4", "0.5", "0.6", "0.7", "0.8", "0.9"]
     assert grids["decoder_depth"].paper == {"1": 84.3, "2": 86.1, "4": 86.6, "16": 87.2}
     assert len(grids["layers_stride"].grid_points()) == 7 and grids["layers_stride"].paper["4x4"] == 87.7
@@ -154,9 +170,12 @@ def test_sweep_files_define_the_papers_grids():
     assert components["rgb_baseline"].stages == ("finetune", "evaluate")
     assert ("model.init_args.objective", "static") in components["2ml_static"].overrides["pretrain"]
     assert grids["tune"].sampler["name"] == "tpe"
-    screen = grids["mask_ratio_probe"]  # pretrain only, the feature probe's R^2 as the objective
+    screen = load_sweep(ROOT / "sweeps/mask_ratio.yaml", level="screening")  # pretrain only, scored by the probe's R^2
     assert screen.stages == ("pretrain",) and screen.metric == "probe/mean/object" and screen.direction == "maximize"
     assert [p.label for p in screen.grid_points()] == [p.label for p in grids["mask_ratio"].grid_points()]
+    # The components' RGB baseline and 2ML have no pretraining to probe: screened are the three GC-MAE objectives.
+    screened = load_sweep(ROOT / "sweeps/components.yaml", level="screening").grid_points()
+    assert [p.label for p in screened] == ["2ml_static", "2ml_dynamic", "full_gcmae"]
 
 
 # --- bad input, before any trial ---------------------------------------------------------------
@@ -200,22 +219,23 @@ def test_a_study_name_clash_with_another_search_space_is_refused(small_store_dir
 def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
     _without_preflight(monkeypatch)
-    argv = ["sweeps/mask_ratio.yaml", "--dry-run", "--points", "0.2,0.9", "--seeds", "1", "--set", "pretrain.trainer.max_steps=7",
-            "--set", "evaluate.episodes=3"]
+    argv = ["sweeps/mask_ratio.yaml", "--dry-run", "--level", "confirmation", "--points", "0.2,0.9", "--seeds", "1",
+            "--set", "pretrain.trainer.max_steps=7", "--set", "evaluate.episodes=3"]
     assert sweep_main(argv) == 0
     out = capsys.readouterr().out
     assert "2 trials (2 points x 1 seeds)" in out and "point 0.6" not in out
-    assert "point 0.2 (paper: -): trial 0 seed 1" in out and out.count("--trainer.max_steps=7") == 2
+    assert "point 0.2 (paper: -; chosen as --points): trial 0 seed 1" in out and out.count("--trainer.max_steps=7") == 2
     assert out.count("--episodes 3") == 2
-    full, smaller = load_sweep(ROOT / "sweeps/mask_ratio.yaml"), load_sweep(
-        ROOT / "sweeps/mask_ratio.yaml", extra_overrides={"pretrain": {"trainer.max_steps": 7}}, only_points=["0.2"])
+    path, level = ROOT / "sweeps/mask_ratio.yaml", "confirmation"
+    full, smaller = load_sweep(path, level=level), load_sweep(
+        path, extra_overrides={"pretrain": {"trainer.max_steps": 7}}, only_points=["0.2"], level=level)
     assert smaller.definition() != full.definition()  # a smaller budget is another study
-    assert load_sweep(ROOT / "sweeps/mask_ratio.yaml", only_points=["0.2"], only_seeds=[0]).definition() == full.definition()
-    _fails(capsys, argv[:2] + ["--set", "pretrain.trainer.max_steps"], "--set", "STAGE.KEY=VALUE", "pretrain, finetune, evaluate")
-    _fails(capsys, argv[:2] + ["--set", "pretrain.trainer.max_stepz=7"], "max_stepz", "--print_config")
-    _fails(capsys, argv[:2] + ["--points", "0.25"], "unknown point(s) 0.25", "0.2, 0.3")
-    _fails(capsys, argv[:2] + ["--seeds", "5"], "--seeds", "[0, 1, 2]")
-    _fails(capsys, argv[:2] + ["--seeds", "a"], "--seeds must be comma-separated integers")
+    assert load_sweep(path, only_points=["0.2"], only_seeds=[0], level=level).definition() == full.definition()
+    _fails(capsys, argv[:4] + ["--set", "pretrain.trainer.max_steps"], "--set", "STAGE.KEY=VALUE", "pretrain, finetune, evaluate")
+    _fails(capsys, argv[:4] + ["--set", "pretrain.trainer.max_stepz=7"], "max_stepz", "--print_config")
+    _fails(capsys, argv[:4] + ["--points", "0.25"], "unknown point(s) 0.25", "0.2, 0.3")
+    _fails(capsys, argv[:4] + ["--seeds", "5"], "--seeds", "[0, 1, 2]")
+    _fails(capsys, argv[:4] + ["--seeds", "a"], "--seeds must be comma-separated integers")
 
 
 # --- the pre-flight: each stage built before any trial ---------------------------------------------
@@ -327,10 +347,11 @@ def _check_e2e(e2e: dict, capsys) -> None:
         assert set(t.user_attrs["config"]) == {"pretrain", "finetune", "evaluate"}
         assert 0.0 <= t.value <= 1.0 and t.value == t.user_attrs["metrics"]["evaluate"]["rollout/success_mean"]
         assert t.intermediate_values  # the pruning callback reported the rollouts from inside the fit
+        assert t.user_attrs["episodes"] == 1 and t.user_attrs["successes"] == round(t.value)  # eval.json's one rollout
     out_csv = Path(e2e["tmp"]) / "results.csv"
     assert report_main([e2e["study"], "--storage", e2e["url"], "--out", str(out_csv)]) == 0
     printed = capsys.readouterr().out
-    assert "0.5 " in printed and "0.75" in printed and "85.0" in printed
+    assert "0.5 " in printed and "0.75" in printed and "85.0" in printed and "pooled rollouts (Wilson intervals):" in printed
     rows = out_csv.read_text().splitlines()
     assert rows[0].startswith("sweep,point,params,n_seeds,mean,std,ci_low,ci_high,paper") and len(rows) == 3
 
@@ -549,20 +570,24 @@ def test_two_worker_processes_split_a_grid_on_postgresql(small_store_dir, tmp_pa
 # --- the notebook --------------------------------------------------------------------------------
 
 
-def _drawn_study(url: str, name: str, plot: str, labels: list[str], paper: dict) -> None:
-    """A study as the runner leaves it (two seeds per point), for the figure kinds the tiny sweep has not."""
+def _drawn_study(url: str, name: str, plot: str, labels: list[str], paper: dict, level: str = "") -> None:
+    """A study as the runner leaves it (two seeds per point), for the figure kinds the tiny sweep has not;
+    at a ``level`` one of a two-level sweep's pair (the confirmation's trials with 10 rollouts each)."""
     study = optuna.create_study(study_name=name, storage=url, direction="maximize")
     space = [{"name": "point", "choices": {label: {} for label in labels}}]
-    for key, value in {"definition": {"metric": "rollout/success_mean", "space": space}, "paper": paper, "plot": plot,
-                       "space": ["point"], "description": "drawn by the test"}.items():
+    metric = "probe/mean/object" if level == "screening" else "rollout/success_mean"
+    for key, value in {"definition": {"metric": metric, "space": space, "level": level}, "paper": paper, "plot": plot,
+                       "space": ["point"], "description": "drawn by the test", "level": level,
+                       "chosen": {label: ["grid end"] for label in labels} if level == "confirmation" else {}}.items():
         study.set_user_attr(key, value)
+    rollouts = lambda value: {"successes": round(10 * value), "episodes": 10} if level == "confirmation" else {}  # noqa: E731
     distributions = {"point": optuna.distributions.CategoricalDistribution(labels),
                      "seed": optuna.distributions.CategoricalDistribution([0, 1])}
     for seed in (0, 1):
         for i, label in enumerate(labels):
             study.add_trial(optuna.trial.create_trial(
                 params={"point": label, "seed": seed}, distributions=distributions, value=0.1 * i + 0.05 * seed,
-                user_attrs={"point": label, "seed": seed, "log_dir": "/nonexistent"}))
+                user_attrs={"point": label, "seed": seed, "log_dir": "/nonexistent", **rollouts(0.1 * i + 0.05 * seed)}))
 
 
 @pytest.mark.slow
@@ -575,6 +600,8 @@ def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
     url = f"sqlite:///{db}"
     _drawn_study(url, "bars", "bars", ["rgb_baseline", "2ml", "full_gcmae"], {"rgb_baseline": 68.2, "full_gcmae": 88.6})
     _drawn_study(url, "table", "table", ["1x1", "2x1", "2x2", "4x4"], {"1x1": 82.5, "4x4": 87.7})
+    _drawn_study(url, "pair-screen", "curve", ["0.2", "0.6", "0.9"], {"0.6": "best"}, level="screening")
+    _drawn_study(url, "pair-confirm", "curve", ["0.2", "0.9"], {"0.6": "best"}, level="confirmation")
     notebook = nbformat.read(ROOT / "notebooks/ablations.ipynb", as_version=4)
     figures = tmp_path / "figures"
     env = {"LIFT3DVLA_SWEEP_STORAGE": url, "LIFT3DVLA_FIGURES_DIR": str(figures), "MPLBACKEND": "Agg"}
@@ -586,7 +613,8 @@ def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
         for k, v in old.items():
             os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
     written = sorted(p.name for p in figures.glob("*.png"))
-    assert {"e2e-cpu.png", "e2e-cpu_curves.png", "bars.png", "table.png"} <= set(written), written
+    assert {"e2e-cpu.png", "e2e-cpu_curves.png", "bars.png", "table.png", "pair-screen.png", "pair-confirm.png",
+            "pair-levels.png"} <= set(written), written
 
 
 # --- the report's intervals and ordering statements ------------------------------------------------
@@ -655,3 +683,211 @@ def test_sweep_report_prints_the_intervals_and_the_statements(tmp_path, capsys):
     assert "ci_low" in printed and "- 4x4 above 1x1 (paper: 87.7 vs 82.5): holds" in printed, printed
     header = out_csv.read_text().splitlines()[0]
     assert header.startswith("sweep,point,params,n_seeds,mean,std,ci_low,ci_high,paper")
+
+
+# --- two-level sweeps: the screening by feature probe, the confirmation by rollouts ----------------
+
+LADDER = [0.3, 0.4, 0.5, 0.6, 0.75]  # paper's best 0.5; the ends 0.3 and 0.75
+
+
+def two_level_sweep(tmp: Path, store_dir: Path, name: str = "levels", **sections) -> Path:
+    """The tiny sweep over a five-point mask-ratio grid, in two levels; ``sections`` replace keys."""
+    fields = {
+        "stages": ["pretrain", "finetune", "evaluate"], "seeds": [0, 1],
+        "space": {"mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": LADDER}},
+        "paper": {0.5: "best"}, "objective": None,
+        "screening": {"objective": {"metric": "probe/mean/object", "direction": "maximize"}},
+        "confirmation": {"objective": {"metric": "rollout/success_mean", "direction": "maximize"}, "evaluate": {"episodes": 1},
+                         "points": ["best", "paper", "ends"]},
+    }
+    return tiny_sweep(tmp, store_dir, name, **{**fields, **sections})
+
+
+def _screened(url: str, study: str, values: dict[str, list[float]], failed: tuple[str, ...] = ()) -> None:
+    """A screening study as the runner leaves it: a COMPLETE trial per (point, seed), FAIL ones for ``failed``."""
+    screen = optuna.create_study(study_name=study, storage=url, direction="maximize")
+    screen.set_user_attr("definition", {"metric": "probe/mean/object", "level": "screening",
+                                        "space": [{"name": "mask_ratio", "values": LADDER}]})
+    distributions = {"mask_ratio": optuna.distributions.CategoricalDistribution(LADDER),
+                     "seed": optuna.distributions.CategoricalDistribution([0, 1, 2])}
+    for label, seeds in values.items():
+        for seed, value in enumerate(seeds):
+            screen.add_trial(optuna.trial.create_trial(
+                params={"mask_ratio": float(label), "seed": seed}, distributions=distributions, value=value,
+                user_attrs={"point": label, "seed": seed}))
+    for label in failed:
+        screen.add_trial(optuna.trial.create_trial(
+            params={"mask_ratio": float(label), "seed": 0}, distributions=distributions, state=TrialState.FAIL,
+            user_attrs={"point": label, "seed": 0}))
+
+
+@pytest.mark.parametrize("values,expect", [
+    # 0.3 has the best single trial, 0.4 the best mean over seeds: the mean decides.
+    ({"0.3": [0.9, 0.1], "0.4": [0.6, 0.6], "0.6": [0.2, 0.3]}, {"0.3": ["grid end"], "0.4": ["screening's best"],
+                                                                  "0.5": ["paper's best"], "0.75": ["grid end"]}),
+    # The screening's best is the paper's: one point, both reasons.
+    ({"0.5": [0.7, 0.8], "0.6": [0.5, 0.5]}, {"0.3": ["grid end"], "0.5": ["screening's best", "paper's best"],
+                                              "0.75": ["grid end"]}),
+    # ... or an end of the grid.
+    ({"0.3": [0.1, 0.2], "0.75": [0.4, 0.5]}, {"0.3": ["grid end"], "0.5": ["paper's best"],
+                                               "0.75": ["screening's best", "grid end"]}),
+])
+def test_the_confirmation_rolls_out_the_screenings_best_the_papers_and_the_ends(values, expect, tmp_path):
+    from lift3dvla.sweeps.levels import confirm
+
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    _screened(url, "levels-cpu-screen", values, failed=("0.6",))  # a failed trial counts for nothing
+    sweep = confirm(load_sweep(two_level_sweep(tmp_path, tmp_path), level="confirmation"), url)
+    assert sweep.chosen == expect
+    assert sweep.only_points == tuple(expect) and [p.label for p, _ in sweep.cells()] == [p for p in expect for _ in (0, 1)]
+
+
+def test_confirmation_points_follow_the_files_selectors(tmp_path):
+    from lift3dvla.sweeps.levels import confirm
+
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    _screened(url, "named-cpu-screen", {"0.4": [0.3], "0.6": [0.2]})
+    confirmation = {"objective": {"metric": "rollout/success_mean"}, "points": ["best", "0.6"]}
+    sweep = confirm(load_sweep(two_level_sweep(tmp_path, tmp_path, "named", confirmation=confirmation),
+                               level="confirmation"), url)
+    assert sweep.chosen == {"0.4": ["screening's best"], "0.6": ["named in the file"]}
+    # Without "best" the screening is never read: the file's points alone, before any screening.
+    confirmation["points"] = ["ends", "paper"]
+    alone = load_sweep(two_level_sweep(tmp_path, tmp_path, "alone", confirmation=confirmation), level="confirmation")
+    assert confirm(alone, f"sqlite:///{tmp_path / 'nowhere.db'}").only_points == ("0.3", "0.5", "0.75")
+
+
+def test_a_confirmation_before_its_screening_has_results_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = two_level_sweep(tmp_path, tmp_path / "no-data-needed")  # refused before validation and the pre-flight
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    argv = [str(path), "--level", "confirmation", "--storage", url]
+    err = _refused(capsys, argv, "confirmation.points", "screening study 'levels-cpu-screen'", "no such database file",
+                   f"lift3dvla sweep {path} --level screening")
+    _screened(url, "levels-cpu-screen", {}, failed=("0.4",))  # the study is there, its one trial failed
+    err = _refused(capsys, argv, "confirmation.points", "screening study 'levels-cpu-screen'", "no complete trial")
+    assert "levels-cpu-confirm" not in [s.study_name for s in optuna.get_all_study_summaries(url)], err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_sweep_file_levels_refuse_bad_input_naming_the_field(tmp_path, capsys, monkeypatch):
+    from lift3dvla.sweeps.spec import SweepError
+
+    monkeypatch.chdir(tmp_path)
+    store = tmp_path / "no-data-needed"
+    rollout_screen = {"objective": {"metric": "rollout/success_mean", "direction": "maximize"}}
+    _fails(capsys, [str(two_level_sweep(tmp_path, store, "a", screening=rollout_screen)), "--dry-run"],
+           "screening.objective.metric must be a feature probe's R^2", "probe/mean/object", "'rollout/success_mean'")
+    _fails(capsys, [str(two_level_sweep(tmp_path, store, "b", screening={"stages": ["pretrain"]})), "--dry-run"],
+           "screening: unknown key(s) stages; allowed: objective, seeds")
+    confirmation = {"objective": {"metric": "rollout/success_mean"}, "points": ["best", "worst"]}
+    _fails(capsys, [str(two_level_sweep(tmp_path, store, "c", confirmation=confirmation)), "--dry-run"],
+           "confirmation.points: unknown worst; allowed: best, paper, ends", "0.3, 0.4")
+    no_rollouts = {"objective": {"metric": "rollout/success_mean"}, "stages": ["pretrain", "finetune"]}
+    _fails(capsys, [str(two_level_sweep(tmp_path, store, "d", confirmation=no_rollouts)), "--dry-run"],
+           "confirmation.stages: the confirmation rolls its points out")
+    path = two_level_sweep(tmp_path, store, "e")
+    _fails(capsys, [str(path)], "has two levels: give --level screening", "--level confirmation")
+    with pytest.raises(SystemExit):  # argparse's choices: "invalid choice: 'screen' (choose from ...)"
+        sweep_main([str(path), "--level", "screen"])
+    assert "--level: invalid choice: 'screen'" in capsys.readouterr().err
+    _fails(capsys, [str(tiny_sweep(tmp_path, store, "f")), "--level", "screening", "--dry-run"], "has no screening or confirmation")
+    one_level = yaml.safe_load(path.read_text())
+    del one_level["confirmation"]
+    (tmp_path / "g.yaml").write_text(yaml.safe_dump(one_level))
+    with pytest.raises(SweepError, match="both screening and confirmation sections; it has only screening"):
+        load_sweep(tmp_path / "g.yaml", level="screening")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_two_levels_run_in_order_and_the_report_shows_each(small_store_dir, tmp_path, capsys, monkeypatch):
+    """The screening's trials (their probe R^2 made up from the mask ratio), then the confirmation on
+    the points they choose, its trials recording their rollouts; the report says which level each is."""
+    monkeypatch.chdir(tmp_path)
+    probe = {0.3: 0.2, 0.4: 0.7, 0.5: 0.5, 0.6: 0.4, 0.75: 0.1}
+    rollouts = {0.3: 2, 0.4: 9, 0.5: 6, 0.75: 0}
+
+    def fake_stages(sweep, point, seed, *, metrics, **_):
+        ratio = point.params["mask_ratio"]
+        metrics["pretrain"] = {"probe/mean/object": probe[ratio] + 0.01 * seed}
+        if "evaluate" in point.stages:
+            metrics["evaluate"] = {"rollout/success_mean": rollouts[ratio] / 10, "eval/successes": rollouts[ratio],
+                                   "eval/episodes": 10}
+
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages", fake_stages)
+    path = two_level_sweep(tmp_path, small_store_dir, "both", confirmation={
+        "objective": {"metric": "rollout/success_mean"}, "evaluate": {"episodes": 1, "max_steps": 5, "workers": 0}})
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert sweep_main([str(path), "--level", "screening", "--storage", url]) == 0
+    assert sweep_main([str(path), "--level", "confirmation", "--storage", url]) == 0
+    screen, confirmed = trials_of("both-cpu-screen", url), trials_of("both-cpu-confirm", url)
+    assert len(screen) == 10 and all("successes" not in t.user_attrs for t in screen)
+    assert sorted({t.user_attrs["point"] for t in confirmed}) == ["0.3", "0.4", "0.5", "0.75"]  # 0.4: the screening's best
+    assert all(t.user_attrs["episodes"] == 10 and t.user_attrs["successes"] == rollouts[t.params["mask_ratio"]] for t in confirmed)
+    capsys.readouterr()
+    assert report_main(["both-cpu-screen", "--storage", url]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("study both-cpu-screen, screening level (probe/mean/object") and "wilson" not in printed, printed
+    out_csv = tmp_path / "confirm.csv"
+    assert report_main(["both-cpu-confirm", "--storage", url, "--out", str(out_csv)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("study both-cpu-confirm, confirmation level of the screening study both-cpu-screen"), printed
+    assert "pooled rollouts (Wilson intervals):" in printed and "screening's best" in printed, printed
+    import csv
+
+    rows = {r["point"]: r for r in csv.DictReader(out_csv.open())}
+    assert rows["0.4"]["successes"] == "18" and rows["0.4"]["episodes"] == "20" and rows["0.4"]["level"] == "confirmation"
+
+
+def _rollout_study(rollouts: dict[str, list[tuple[int, int]]], paper: dict) -> optuna.Study:
+    """An in-memory confirmation study: per point, (successes, episodes) of each seed's trial."""
+    study = optuna.create_study(study_name="confirm", direction="maximize")
+    study.set_user_attr("paper", paper)
+    study.set_user_attr("definition", {"metric": "rollout/success_mean", "space": [], "level": "confirmation"})
+    distributions = {"point": optuna.distributions.CategoricalDistribution(list(rollouts)),
+                     "seed": optuna.distributions.CategoricalDistribution(list(range(10)))}
+    for label, seeds in rollouts.items():
+        for seed, (successes, episodes) in enumerate(seeds):
+            study.add_trial(optuna.trial.create_trial(
+                params={"point": label, "seed": seed}, distributions=distributions, value=successes / episodes,
+                user_attrs={"point": label, "seed": seed, "successes": successes, "episodes": episodes}))
+    return study
+
+
+def test_rollouts_pool_over_seeds_into_a_wilson_interval():
+    from lift3dvla.sweeps.report import summarize
+
+    rows = {r["point"]: r for r in summarize(_rollout_study({"a": [(3, 10), (4, 10), (5, 10)], "b": [(0, 10)] * 3}, {}))}
+    # Wilson 95% at 12 of 30 and 0 of 30, by hand (and the brute-force inversion of the score test).
+    assert (rows["a"]["successes"], rows["a"]["episodes"], rows["a"]["rate"]) == (12, 30, pytest.approx(0.4))
+    assert (rows["a"]["wilson_low"], rows["a"]["wilson_high"]) == pytest.approx((0.24590, 0.57680), abs=5e-5)
+    assert (rows["b"]["wilson_low"], rows["b"]["wilson_high"]) == pytest.approx((0.0, 0.11352), abs=5e-5)
+    assert rows["a"]["level"] == "confirmation"
+    probe_only = summarize(_measured_study({"a": [0.5, 0.6]}, {}))[0]
+    assert probe_only["episodes"] == probe_only["wilson_low"] == ""  # no rollouts, no Wilson interval
+
+
+def test_ordering_over_pooled_rollouts_uses_the_wilson_intervals():
+    # Seeds that disagree (t interval over three seeds: wide) but 23/30 against 6/30 rollouts pooled.
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    rows = summarize(_rollout_study({"1x1": [(0, 10), (6, 10), (0, 10)], "4x4": [(10, 10), (3, 10), (10, 10)]},
+                                    {"1x1": 82.5, "4x4": 87.7}))
+    over_seeds = "\n".join(ordering_statements(rows))
+    pooled = "\n".join(ordering_statements(rows, over="rollouts"))
+    assert "4x4 above 1x1 (paper: 87.7 vs 82.5): not resolved" in over_seeds, over_seeds
+    assert "4x4 above 1x1 (paper: 87.7 vs 82.5): holds" in pooled and "4x4 (0.767 [" in pooled, pooled
+    reversed_ = summarize(_rollout_study({"1x1": [(27, 30)], "4x4": [(3, 30)]}, {"1x1": 82.5, "4x4": 87.7}))
+    text = "\n".join(ordering_statements(reversed_, over="rollouts"))
+    assert "our best point: 1x1" in text and "does not hold" in text and "reversed" in text, text
+    assert ordering_statements(summarize(_measured_study({"a": [0.5]}, {})), over="rollouts") == ["no point has recorded rollouts"]
+
+
+def test_eval_metrics_count_every_tasks_rollouts(tmp_path):
+    from lift3dvla.sweeps.stages import eval_metrics
+
+    summary = {"overall": {"success_rate": 0.45}, "per_task": {"reach": {"successes": 7, "episodes": 10},
+                                                               "button-press": {"successes": 2, "episodes": 10}}}
+    (tmp_path / "eval.json").write_text(json.dumps(summary))
+    got = eval_metrics(tmp_path / "eval.json")
+    assert (got["eval/successes"], got["eval/episodes"], got["rollout/success_mean"]) == (9, 20, 0.45)

@@ -33,7 +33,7 @@ commands:
   eval                         roll out a policy checkpoint in MetaWorld, write eval.json
   probe                        linear probe of a frozen encoder's features: R^2 of hand, object and goal positions
   sweep                        run an Optuna sweep file (sweeps/*.yaml): trials of pretrain / finetune / eval
-  sweep-report                 a sweep's mean and std per point beside the paper's numbers, as CSV
+  sweep-report                 a sweep's mean, std and intervals per point beside the paper's numbers, as CSV
 
 `lift3dvla <command> --help` shows the command's options."""
 

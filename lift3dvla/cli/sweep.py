@@ -1,8 +1,12 @@
 """``lift3dvla sweep`` and ``lift3dvla sweep-report``.
 
-    lift3dvla sweep sweeps/mask_ratio.yaml [--storage URL] [--n-trials N] [--workers N] [--preset cpu] [--dry-run [--smoke]]
-        [--set STAGE.KEY=VALUE ...] [--points 0.2,0.6] [--seeds 0] [--study NAME]
+    lift3dvla sweep sweeps/mask_ratio.yaml --level screening|confirmation [--storage URL] [--n-trials N] [--workers N]
+        [--preset cpu] [--dry-run [--smoke]] [--set STAGE.KEY=VALUE ...] [--points 0.2,0.6] [--seeds 0] [--study NAME]
     lift3dvla sweep-report STUDY [--storage URL] [--out results.csv]
+
+A two-level sweep file runs its ``--level screening`` study first (every point, scored by a feature
+probe), then its ``--level confirmation`` study (rollouts of the points chosen from the screening's
+results); ``--dry-run`` without ``--level`` checks and prints both.
 
 The default storage is the SQLite file ``runs/sweeps/optuna.db``; with ``postgresql://...`` workers on
 many machines share one study. Each trial logs to ``runs/sweeps/<study>/trial_<n>/``.
@@ -16,11 +20,12 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from lift3dvla.parsing import OneLineArgumentParser
 from lift3dvla.sweeps import SweepError, load_sweep
-from lift3dvla.sweeps.spec import parse_set
+from lift3dvla.sweeps.spec import LEVELS, REASONS, parse_set, sweep_levels
 
 log = logging.getLogger("lift3dvla.sweeps")
 
@@ -31,7 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--storage", default=None, help="Optuna storage URL (default: sqlite:///<runs-dir>/optuna.db)")
     parser.add_argument("--runs-dir", default="runs/sweeps", help="trial logs go to <runs-dir>/<study>/trial_<n> (default runs/sweeps)")
     parser.add_argument("--preset", default=None, help="cpu or paper: which base configs (default: the file's preset)")
-    parser.add_argument("--study", default=None, help="study name (default: the file's `study`, else <file stem>-<preset>)")
+    parser.add_argument("--study", default=None, help="study name (default: the file's `study`, else <file stem>-<preset>; "
+                        "a two-level file's levels add -screen / -confirm)")
+    parser.add_argument("--level", default=None, choices=LEVELS, help="a two-level sweep file's study: screening (feature "
+                        "probe, every point) or confirmation (rollouts of the screening's best, the paper's best and the grid's ends)")
     parser.add_argument("--n-trials", type=int, default=None, help="start at most N trials in this run (default: until done)")
     parser.add_argument("--workers", type=int, default=1, help="trials run at once by this process (default 1)")
     parser.add_argument("--heartbeat", type=int, default=30, help="seconds between a running trial's heartbeats; "
@@ -39,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE",
                         help="an extra fixed override, after the preset's (repeatable), e.g. pretrain.trainer.max_steps=60 "
                              "or evaluate.episodes=5: a smaller budget; it changes the study's definition, so give a new --study")
-    parser.add_argument("--points", default=None, help="comma-separated grid point labels to run now (default: all)")
+    parser.add_argument("--points", default=None, help="comma-separated grid point labels to run now (default: all; at the "
+                        "confirmation: the points its file chooses, from the screening's results)")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds of the file's to run now (default: all)")
     parser.add_argument("--dry-run", action="store_true", help="check everything (the pre-flight builds each stage once) and print the trials, run nothing")
     parser.add_argument("--smoke", action="store_true", help="with --dry-run: also run the first cell's stages for real at toy "
@@ -56,7 +65,8 @@ def _setup_logging() -> None:
 def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
     from lift3dvla.sweeps.stages import eval_args, fit_args
 
-    print(f"sweep {sweep.path}: study {sweep.study!r}, preset {sweep.preset}, sampler {sweep.sampler['name']}, "
+    level = f", level {sweep.level}" if sweep.level else ""
+    print(f"sweep {sweep.path}: study {sweep.study!r}{level}, preset {sweep.preset}, sampler {sweep.sampler['name']}, "
           f"objective {sweep.direction} {sweep.metric}")
     if sweep.sampler["name"] == "tpe":
         print(f"{sweep.sampler.get('n_trials', 20)} TPE trials over: " + ", ".join(
@@ -67,6 +77,9 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
         cells = sweep.cells()
         chosen = {point.label for point, _ in cells}
         print(f"{len(cells)} trials ({len(chosen)} points x {len(cells) // max(len(chosen), 1)} seeds):")
+    if sweep.level == "confirmation" and "best" in sweep.selectors and not any(
+            REASONS["best"] in reasons for reasons in sweep.chosen.values()):
+        print(f"  (and the screening's best point, once the study {sweep.screening_study!r} has a complete trial)")
     numbers = {}
     for n, (point, seed) in enumerate(cells):
         numbers.setdefault(point.label, []).append((n, seed))
@@ -74,7 +87,8 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
         if point.label not in numbers:
             continue
         trials = ", ".join(f"trial {n} seed {seed}" for n, seed in numbers[point.label])
-        print(f"  point {point.label} (paper: {sweep.paper.get(point.label, '-')}): {trials}")
+        why = f"; chosen as {', '.join(sweep.chosen[point.label])}" if point.label in sweep.chosen else ""
+        print(f"  point {point.label} (paper: {sweep.paper.get(point.label, '-')}{why}): {trials}")
         n, seed = numbers[point.label][0]
         encoder = "<pretrain>/checkpoints/encoder.pt" if "pretrain" in point.stages else None
         for stage in point.stages:
@@ -94,41 +108,28 @@ def main(argv: list[str]) -> int:
     if args.smoke and not args.dry_run:
         parser.error("--smoke goes with --dry-run (it checks the stages at toy size instead of running the sweep)")
     _setup_logging()
+    from lift3dvla.sweeps.storage import default_storage
+
+    runs_dir = Path(args.runs_dir)
+    url = args.storage or default_storage(runs_dir)
     try:
-        seeds = None
-        if args.seeds is not None:
-            try:
-                seeds = [int(s) for s in args.seeds.split(",")]
-            except ValueError:
-                raise SweepError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
-        sweep = load_sweep(args.sweep, args.preset, args.study, extra_overrides=parse_set(args.set),
-                           only_points=args.points.split(",") if args.points is not None else None, only_seeds=seeds)
-        if args.smoke:  # the checks below, the printed commands and the smoke run all see the toy-size stages
-            from lift3dvla.sweeps.smoke import smoke_sweep
-
-            sweep = smoke_sweep(sweep)
-        from lift3dvla.sweeps.preflight import preflight
-        from lift3dvla.sweeps.storage import build_pruner, default_storage, normalize_url
-        from lift3dvla.sweeps.validate import validate
-
-        build_pruner(sweep.pruner)
-        points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
-        validate(sweep, points)
-        normalize_url(args.storage or default_storage(Path(args.runs_dir)))  # a URL we cannot open, before the pre-flight's work
-        preflight(sweep, points)  # builds one cell per stage list: a refused setting fails here, not in every trial
+        # A dry run of a two-level file without --level checks and prints both levels.
+        levels = [args.level] if args.level or not args.dry_run else list(sweep_levels(args.sweep)) or [None]
+        sweeps = [_load(args, level) for level in levels]  # every level's file checks before any level's long ones
+        checked = [_check(args, sweep, url) for sweep in sweeps]
         if args.dry_run:
-            dry_run(sweep, points, args.runs_dir)
-            if args.smoke:
-                from lift3dvla.sweeps.smoke import smoke
+            for sweep, points in checked:
+                dry_run(sweep, points, args.runs_dir)
+                if args.smoke:
+                    from lift3dvla.sweeps.smoke import smoke
 
-                for stage, command in smoke(sweep, points).items():
-                    print(f"  smoke {stage}: ok (lift3dvla {' '.join(command)})")
+                    for stage, command in smoke(sweep, points).items():
+                        print(f"  smoke {stage}: ok (lift3dvla {' '.join(command)})")
             return 0
+        sweep, _ = checked[0]
         from lift3dvla.sweeps.runner import Run, run_sweep
         from lift3dvla.sweeps.storage import open_storage, open_study, redact
 
-        runs_dir = Path(args.runs_dir)
-        url = args.storage or default_storage(runs_dir)
         storage = open_storage(url, heartbeat=args.heartbeat)
         study = open_study(sweep, storage)
     except SweepError as error:
@@ -150,6 +151,44 @@ def main(argv: list[str]) -> int:
 RUN_STATES = (("COMPLETE", "completed"), ("PRUNED", "pruned"), ("FAIL", "failed"))
 
 
+def _load(args: argparse.Namespace, level: str | None):
+    """The sweep file at one level, with the command line's choices (the smoke's toy-size stages too)."""
+    seeds = None
+    if args.seeds is not None:
+        try:
+            seeds = [int(s) for s in args.seeds.split(",")]
+        except ValueError:
+            raise SweepError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    sweep = load_sweep(args.sweep, args.preset, args.study, extra_overrides=parse_set(args.set),
+                       only_points=args.points.split(",") if args.points is not None else None, only_seeds=seeds, level=level)
+    if args.smoke:  # the checks below, the printed commands and the smoke run all see the toy-size stages
+        from lift3dvla.sweeps.smoke import smoke_sweep
+
+        sweep = smoke_sweep(sweep)
+    return sweep
+
+
+def _check(args: argparse.Namespace, sweep, url: str):
+    """The sweep and its points after every check that comes before a trial: the storage URL, the
+    confirmation's points from the screening's results, the overrides, the pre-flight."""
+    from lift3dvla.sweeps.preflight import preflight
+    from lift3dvla.sweeps.storage import build_pruner, normalize_url
+    from lift3dvla.sweeps.validate import validate
+
+    normalize_url(url)  # a URL we cannot open, before the pre-flight's work
+    if sweep.level == "confirmation" and args.points is None:
+        from lift3dvla.sweeps.levels import confirm
+
+        sweep = confirm(sweep, url, required=not args.dry_run)
+    elif sweep.level == "confirmation":  # picked by hand: no screening needed
+        sweep = replace(sweep, chosen={label: ["--points"] for label in sweep.only_points})
+    build_pruner(sweep.pruner)
+    points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
+    validate(sweep, points)
+    preflight(sweep, points)  # builds one cell per stage list: a refused setting fails here, not in every trial
+    return sweep, points
+
+
 def _counts(counts: dict) -> str:
     return ", ".join(f"{n} {state.lower()}" for state, n in counts.items())
 
@@ -164,6 +203,13 @@ def _example_point(sweep):
             mid = (p.low * p.high) ** 0.5 if p.log else (p.low + p.high) / 2
             params[p.name] = int(round(mid)) if p.type == "int" else mid
     return sweep.point(params)
+
+
+def _level(study) -> str:
+    """", screening level" / ", confirmation level of the screening study X" ("" for a one-level study)."""
+    level = study.user_attrs.get("level") or study.user_attrs.get("definition", {}).get("level", "")
+    screening = study.user_attrs.get("screening_study")
+    return f", {level} level" + (f" of the screening study {screening}" if screening else "") if level else ""
 
 
 def report_main(argv: list[str]) -> int:
@@ -182,10 +228,14 @@ def report_main(argv: list[str]) -> int:
         print(f"lift3dvla sweep-report: {error}", file=sys.stderr)
         return 2
     rows = summarize(study)
-    print(f"study {args.study} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success; "
-          "ci: 95% t interval over seeds)")
+    print(f"study {args.study}{_level(study)} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success; "
+          "ci: 95% t interval over seeds" + ("; wilson: 95% interval of every seed's rollouts pooled" if any(r["episodes"] for r in rows) else "") + ")")
     print(format_table(rows))
-    print("\n".join(f"- {line}" for line in ordering_statements(rows, study.direction.name.lower())))
+    direction = study.direction.name.lower()
+    print("\n".join(f"- {line}" for line in ordering_statements(rows, direction)))
+    if any(r["episodes"] for r in rows):
+        print("pooled rollouts (Wilson intervals):")
+        print("\n".join(f"- {line}" for line in ordering_statements(rows, direction, over="rollouts")))
     if args.out:
         write_csv(rows, args.out)
         print(f"wrote {args.out}")

@@ -1,6 +1,8 @@
 """A finished (or running) sweep as one row per grid point: mean, std and 95% interval of the objective
 across seeds, beside the paper's number for that point (from the sweep file's ``paper`` mapping, in
-%); and whether the paper's ordering of the points holds, stated from those intervals."""
+%); for rollout trials also the pooled success rate of every seed's rollouts with its Wilson 95%
+interval; and whether the paper's ordering of the points holds, stated from those intervals. A
+two-level sweep's studies say their level, and the confirmation why each point was chosen."""
 
 from __future__ import annotations
 
@@ -13,9 +15,13 @@ from pathlib import Path
 import optuna
 from optuna.trial import TrialState
 
-from lift3dvla.sweeps.spec import Param, SweepError, grid_params, point_label
+from lift3dvla.evaluation.intervals import wilson_interval
+from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, paper_numbers, point_label
 
-COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric")
+COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
+           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen")
+# The intervals a statement can compare points by: (value, low, high, count) columns of a row.
+OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 
 
 def seed_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
@@ -39,10 +45,22 @@ def load_study(name: str, storage: str) -> optuna.Study:
     return optuna.load_study(study_name=name, storage=backend)
 
 
+def rollout_interval(trials: list[optuna.trial.FrozenTrial]) -> dict:
+    """The trials' rollouts pooled (the ``successes`` and ``episodes`` the runner records from
+    eval.json): successes, episodes, rate and Wilson 95% interval; empty cells without rollouts."""
+    recorded = [t for t in trials if t.state == TrialState.COMPLETE and t.user_attrs.get("episodes")]
+    successes, episodes = sum(t.user_attrs["successes"] for t in recorded), sum(t.user_attrs["episodes"] for t in recorded)
+    if not episodes:
+        return {"successes": "", "episodes": "", "rate": "", "wilson_low": "", "wilson_high": ""}
+    low, high = wilson_interval(successes, episodes)
+    return {"successes": successes, "episodes": episodes, "rate": successes / episodes, "wilson_low": low, "wilson_high": high}
+
+
 def summarize(study: optuna.Study) -> list[dict]:
     """One row per point, in the sweep's grid order (then any other sampled points)."""
     definition = study.user_attrs.get("definition", {})
     paper = study.user_attrs.get("paper", {})
+    chosen = study.user_attrs.get("chosen", {})
     grid = [Param(**p) for p in definition.get("space", [])]
     trials: dict[str, list[optuna.trial.FrozenTrial]] = {}
     params: dict[str, dict] = {}
@@ -64,60 +82,72 @@ def summarize(study: optuna.Study) -> list[dict]:
             "ci_low": interval[0] if interval else "", "ci_high": interval[1] if interval else "",
             "paper": paper.get(label, ""), "pruned": sum(t.state == TrialState.PRUNED for t in trials[label]),
             "failed": sum(t.state == TrialState.FAIL for t in trials[label]), "metric": definition.get("metric", ""),
+            **rollout_interval(trials[label]), "level": definition.get("level", ""), "chosen": ", ".join(chosen.get(label, [])),
         })
     return rows
 
 
-def _point(row: dict) -> str:
-    interval = f" [{row['ci_low']:.3f}, {row['ci_high']:.3f}]" if row["ci_low"] != "" else " (one seed, no interval)"
-    return f"{row['point']} ({row['mean']:.3f}{interval})"
+def best_row(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> dict | None:
+    """The row with the best value (mean over seeds, or pooled rollout rate); the first in grid order on a tie."""
+    value, _, _, count = OVER[over]
+    measured = [r for r in rows if r[count]]
+    sign = 1 if direction == "maximize" else -1
+    return max(measured, key=lambda r: sign * r[value]) if measured else None
 
 
-def _compare(better: dict, worse: dict, maximize: bool) -> str:
+def _point(row: dict, over: str = "seeds") -> str:
+    value, low, high, _ = OVER[over]
+    interval = f" [{row[low]:.3f}, {row[high]:.3f}]" if row[low] != "" else " (one seed, no interval)"
+    return f"{row['point']} ({row[value]:.3f}{interval})"
+
+
+def _compare(better: dict, worse: dict, maximize: bool, over: str = "seeds") -> str:
     """Whether ``better`` beats ``worse`` by more than their intervals (they do not overlap): "holds",
     "reversed" or "not resolved"."""
-    if better["ci_low"] == "" or worse["ci_low"] == "":
+    _, low, high, _ = OVER[over]
+    if better[low] == "" or worse[low] == "":
         return "not resolved"
-    above = lambda a, b: a["ci_low"] > b["ci_high"] if maximize else a["ci_high"] < b["ci_low"]  # noqa: E731
+    above = lambda a, b: a[low] > b[high] if maximize else a[high] < b[low]  # noqa: E731
     return "holds" if above(better, worse) else "reversed" if above(worse, better) else "not resolved"
 
 
-def ordering_statements(rows: list[dict], direction: str = "maximize") -> list[str]:
-    """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals:
-    the paper's best point against ours, and the paper's best against its worst (where it gives
-    numbers). The paper's numbers are success rates: higher is better whatever our objective's
-    direction. A point whose paper entry is text ("best") is its best point."""
-    measured = [r for r in rows if r["n_seeds"]]
+def ordering_statements(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> list[str]:
+    """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals
+    (``over``: "seeds", the t interval of the mean over seeds, or "rollouts", the Wilson interval of
+    the pooled rollouts): the paper's best point against ours, and the paper's best against its worst
+    (where it gives numbers). The paper's numbers are success rates: higher is better whatever our
+    objective's direction. A point whose paper entry is text ("best") is its best point."""
+    _, _, _, count = OVER[over]
+    measured = [r for r in rows if r[count]]
     if not measured:
-        return ["no point has a completed trial yet"]
+        return ["no point has a completed trial yet" if over == "seeds" else "no point has recorded rollouts"]
     maximize = direction == "maximize"
-    ours = max(measured, key=lambda r: r["mean"] if maximize else -r["mean"])
+    ours = best_row(measured, direction, over)
     papers = {r["point"]: r["paper"] for r in measured if r["paper"] != ""}
-    numeric = {k: float(v) for k, v in papers.items() if isinstance(v, (int, float)) or str(v).replace(".", "", 1).isdigit()}
-    named = [k for k, v in papers.items() if k not in numeric]
+    numeric = paper_numbers(papers)
     by_label = {r["point"]: r for r in measured}
-    statements = [f"our best point: {_point(ours)}"]
-    paper_best = named[0] if named else (max(numeric, key=numeric.get) if numeric else None)
-    if paper_best is None:
+    statements = [f"our best point: {_point(ours, over)}"]
+    paper_point = paper_best(papers)
+    if paper_point is None:
         return statements + ["the paper gives no number for a measured point: no ordering to check"]
-    best = by_label[paper_best]
+    best = by_label[paper_point]
     if best is ours:
-        statements.append(f"the paper's best point {_point(best)} is our best too")
-    elif _compare(ours, best, maximize) == "holds":  # ours has the best mean: never "reversed"
-        statements.append(f"the paper's best point {_point(best)} is below our best {_point(ours)} by more than "
+        statements.append(f"the paper's best point {_point(best, over)} is our best too")
+    elif _compare(ours, best, maximize, over) == "holds":  # ours has the best value: never "reversed"
+        statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
                           "the intervals: the paper's ordering does not hold")
     else:
-        statements.append(f"the paper's best point {_point(best)} is within the interval of our best {_point(ours)}: "
+        statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}: "
                           "not resolved against the paper")
     if len(numeric) >= 2:
         worst = min(numeric, key=numeric.get)
-        verdict = _compare(best, by_label[worst], maximize)
-        gap = f"{paper_best} above {worst} (paper: {numeric[paper_best]:g} vs {numeric[worst]:g})"
+        pair = f"({_point(best, over)} vs {_point(by_label[worst], over)})"
+        gap = f"{paper_point} above {worst} (paper: {numeric[paper_point]:g} vs {numeric[worst]:g})"
         statements.append({
-            "holds": f"{gap}: holds, by more than the intervals ({_point(best)} vs {_point(by_label[worst])})",
-            "not resolved": f"{gap}: not resolved, the intervals overlap ({_point(best)} vs {_point(by_label[worst])})",
-            "reversed": f"{gap}: reversed, {worst} is above by more than the intervals ({_point(best)} vs {_point(by_label[worst])})",
-        }[verdict])
+            "holds": f"{gap}: holds, by more than the intervals {pair}",
+            "not resolved": f"{gap}: not resolved, the intervals overlap {pair}",
+            "reversed": f"{gap}: reversed, {worst} is above by more than the intervals {pair}",
+        }[_compare(best, by_label[worst], maximize, over)])
     return statements
 
 
@@ -130,10 +160,15 @@ def write_csv(rows: list[dict], path: str | Path) -> None:
 
 
 def format_table(rows: list[dict]) -> str:
+    """The rows as text; the rollout columns where some point has rollouts, the reasons at a confirmation."""
     def cell(column: str, v) -> str:
-        return f"{v:.3f}" if isinstance(v, float) and column in ("mean", "std", "ci_low", "ci_high") else str(v)
+        return f"{v:.3f}" if isinstance(v, float) and column not in ("paper",) else str(v)
 
     shown = ("point", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed")
+    if any(r["episodes"] for r in rows):
+        shown += ("successes", "episodes", "rate", "wilson_low", "wilson_high")
+    if any(r["chosen"] for r in rows):
+        shown += ("chosen",)
     table = [shown] + [tuple(cell(c, r[c]) for c in shown) for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(shown))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in table)

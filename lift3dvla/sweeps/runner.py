@@ -142,6 +142,9 @@ class Run:
                 raise RuntimeError(f"no stage logged the objective {self.sweep.metric!r}; logged: "
                                    f"{sorted({k for m in metrics.values() for k in m})}")
             state = TrialState.COMPLETE
+            rollouts = metrics.get("evaluate", {})
+            if "eval/episodes" in rollouts:  # pooled over seeds by the report (Wilson interval)
+                info.update(successes=int(rollouts["eval/successes"]), episodes=int(rollouts["eval/episodes"]))
         except Exception as error:  # a failed trial is recorded and the study goes on
             pruned = self.storage.get_trial_user_attrs(trial._trial_id).get("pruned_at_epoch")
             state = TrialState.PRUNED if isinstance(error, StageFailed) and pruned is not None else TrialState.FAIL

@@ -4,13 +4,19 @@ A sweep file names its base configs per ``preset``, the ``stages`` a trial runs,
 config overrides, ``seeds`` per point, the ``objective``, the ``sampler`` and the ``pruner``. Every
 key is checked here, so a typo fails with the file's field and the allowed names before any trial
 runs; that the overrides are real config fields is checked by ``lift3dvla.sweeps.validate``.
+
+A two-level file (the GC-MAE ablations) has a ``screening`` and a ``confirmation`` section, each a
+study of its own (``--level``): the screening pretrains every grid point and scores it by a feature
+probe's R^2 on held-out episodes (minutes a point); the confirmation rolls out a few points, the
+screening's best, the paper's best and the grid's ends (hours a point). A section's keys replace the
+file's top-level ones for its level; the screening always runs the pretrain stage alone.
 """
 
 from __future__ import annotations
 
 import itertools
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,11 +26,17 @@ STAGES = ("pretrain", "finetune", "evaluate")
 FIT_STAGES = ("pretrain", "finetune")
 SAMPLERS = ("grid", "tpe")
 TOP_KEYS = ("study", "description", "preset", "presets", "stages", "overrides", "space", "seeds",
-            "objective", "sampler", "pruner", "paper", "plot")
+            "objective", "sampler", "pruner", "paper", "plot", "screening", "confirmation")
 PRESET_KEYS = ("pretrain", "finetune", "evaluate", "overrides")
 PARAM_KEYS = ("stage", "key", "values", "labels", "low", "high", "log", "type", "choices")
 CHOICE_KEYS = ("stages", *STAGES, "presets")
 PLOTS = ("curve", "bars", "table")
+LEVELS = ("screening", "confirmation")
+LEVEL_SUFFIX = {"screening": "screen", "confirmation": "confirm"}  # of the study names: mask_ratio-cpu-screen
+LEVEL_KEYS = {"screening": ("objective", "seeds"), "confirmation": ("stages", "objective", "seeds", "evaluate", "points")}
+SCREENING_STAGES = ("pretrain",)  # the stage whose FeatureProbe callback logs probe/<feature>/<target>
+SELECTORS = ("best", "paper", "ends")  # the confirmation's points, besides grid labels
+REASONS = {"best": "screening's best", "paper": "paper's best", "ends": "grid end"}  # why a point is confirmed
 
 
 class SweepError(ValueError):
@@ -89,6 +101,13 @@ class Sweep:
     # Config files read after every override, per fit stage: the smoke run's toy-size files
     # (``lift3dvla.sweeps.smoke``). Not part of the definition either.
     last_configs: dict[str, list[str]] = field(default_factory=dict)
+    # Two-level files: "screening" or "confirmation" ("" for a one-level file); the confirmation's point
+    # selectors (``SELECTORS`` and grid labels) and the screening study its "best" comes from; the
+    # points this run confirms, each with why (``lift3dvla.sweeps.levels.confirm``; not part of the definition).
+    level: str = ""
+    selectors: tuple[str, ...] = ()
+    screening_study: str = ""
+    chosen: dict[str, list[str]] = field(default_factory=dict)
 
     def definition(self) -> dict:
         """What makes two runs the same study (stored with it; report metadata left out)."""
@@ -96,6 +115,7 @@ class Sweep:
             "preset": self.preset, "configs": self.configs, "evaluate": self.evaluate, "stages": list(self.stages),
             "overrides": self.overrides, "space": [p.__dict__ for p in self.space], "seeds": list(self.seeds),
             "metric": self.metric, "direction": self.direction, "sampler": self.sampler, "pruner": self.pruner,
+            **({"level": self.level} if self.level else {}),  # one-level studies keep their stored definition
         }, default=str))
 
     def point(self, params: dict[str, Any]) -> Point:
@@ -112,10 +132,26 @@ class Sweep:
                 if p.labels is not None:
                     value = p.values[p.labels.index(value)]
                 overrides[p.stage].append((p.key, value))
+        if self.level == "screening":  # a choice without pretraining (the RGB baseline) has nothing to probe
+            stages = tuple(s for s in stages if s in SCREENING_STAGES)
         return Point(point_label(params), dict(params), stages, {s: overrides[s] for s in stages})
 
     def grid_points(self) -> list[Point]:
-        return [self.point(params) for params in grid_params(self.space)]
+        """Every point of the grid this level runs (at the screening: those with a pretrain stage)."""
+        return [point for point in map(self.point, grid_params(self.space)) if point.stages]
+
+    def confirmation_points(self, best: str | None) -> dict[str, list[str]]:
+        """The points the confirmation rolls out, in grid order, each with the selectors that chose it:
+        the screening's ``best`` (None: not known yet, left out), the paper's best, the grid's two ends
+        (first and last in file order) and any grid label named outright."""
+        labels = [point_label(params) for params in grid_params(self.space)]
+        picks = {"best": [best] if best is not None else [], "paper": [paper_best(self.paper)],
+                 "ends": [labels[0], labels[-1]]}
+        reasons: dict[str, list[str]] = {}
+        for selector in self.selectors:
+            for label in picks.get(selector, [selector]):
+                reasons.setdefault(label, []).append(REASONS.get(selector, "named in the file"))
+        return {label: reasons[label] for label in labels if label in reasons}
 
     def cells(self) -> list[tuple[Point, int]]:
         """The (point, seed) grid cells this run takes, in file order."""
@@ -137,6 +173,29 @@ def point_label(params: dict[str, Any]) -> str:
     if len(params) == 1:
         return text(next(iter(params.values())))
     return ",".join(f"{k}={text(v)}" for k, v in params.items())
+
+
+def paper_numbers(paper: dict[str, Any]) -> dict[str, float]:
+    """The entries of a ``paper`` mapping that are numbers (success rates in %)."""
+    return {k: float(v) for k, v in paper.items()
+            if not isinstance(v, bool) and (isinstance(v, (int, float)) or str(v).replace(".", "", 1).isdigit())}
+
+
+def paper_best(paper: dict[str, Any]) -> str | None:
+    """The paper's best point: the one its entry names in words ("best"), else the highest number."""
+    numbers = paper_numbers(paper)
+    named = [k for k, v in paper.items() if k not in numbers and v != ""]
+    return named[0] if named else (max(numbers, key=numbers.get) if numbers else None)
+
+
+def check_probe_metric(metric: Any) -> None:
+    """A screening's objective: ``probe/<feature>/<target>``, which the pretrain stage's FeatureProbe logs."""
+    from lift3dvla.evaluation.probe import FEATURES, PROBE_TARGETS
+
+    names = [f"probe/{feature}/{target}" for feature in FEATURES for target in PROBE_TARGETS]
+    if metric not in names:
+        raise SweepError(f"screening.objective.metric must be a feature probe's R^2 (the screening runs no rollouts), "
+                         f"one of {', '.join(names)}; got {metric!r}")
 
 
 def _mapping(where: str, mapping: Any) -> dict:
@@ -230,13 +289,7 @@ def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
     return overrides
 
 
-def load_sweep(path: str | Path, preset: str | None = None, study: str | None = None,
-               extra_overrides: dict[str, dict[str, Any]] | None = None, only_points: list[str] | None = None,
-               only_seeds: list[int] | None = None) -> Sweep:
-    """Read and check a sweep file; ``preset`` / ``study`` override the file's. ``extra_overrides``
-    (``--set``) go after the preset's and are part of the study's definition; ``only_points`` /
-    ``only_seeds`` pick the grid cells this run takes."""
-    path = Path(path)
+def _read(path: Path) -> dict:
     if not path.is_file():
         raise SweepError(f"sweep file {path} not found")
     try:
@@ -244,12 +297,44 @@ def load_sweep(path: str | Path, preset: str | None = None, study: str | None = 
     except yaml.YAMLError as error:
         raise SweepError(f"{path} is not valid YAML: {error}") from None
     raw = _check_keys(str(path), raw, TOP_KEYS)
+    given = [level for level in LEVELS if level in raw]
+    if given and len(given) != len(LEVELS):
+        raise SweepError(f"{path}: a two-level sweep has both {' and '.join(LEVELS)} sections; it has only {given[0]}")
+    return raw
+
+
+def sweep_levels(path: str | Path) -> tuple[str, ...]:
+    """The file's levels: ``LEVELS`` for a two-level file, () for a one-level one."""
+    return tuple(level for level in LEVELS if level in _read(Path(path)))
+
+
+def load_sweep(path: str | Path, preset: str | None = None, study: str | None = None,
+               extra_overrides: dict[str, dict[str, Any]] | None = None, only_points: list[str] | None = None,
+               only_seeds: list[int] | None = None, level: str | None = None) -> Sweep:
+    """Read and check a sweep file; ``preset`` / ``study`` override the file's. ``extra_overrides``
+    (``--set``) go after the preset's and are part of the study's definition; ``only_points`` /
+    ``only_seeds`` pick the grid cells this run takes. ``level`` picks a two-level file's study (a
+    study name, the file's or ``study``, gets the level's suffix: ``mask_ratio-cpu-screen``)."""
+    path = Path(path)
+    raw = _read(path)
+    levels = tuple(name for name in LEVELS if name in raw)
+    if level is not None and level not in LEVELS:
+        raise SweepError(f"--level {level!r}: allowed: {', '.join(LEVELS)}")
+    if levels and level is None:
+        raise SweepError(f"{path} has two levels: give --level screening (the probe screen, first) or --level confirmation (rollouts)")
+    if level is not None and not levels:
+        raise SweepError(f"--level {level}: {path} has no {' or '.join(LEVELS)} section (a one-level sweep); leave --level out")
+    section = dict(_check_keys(level, raw[level] or {}, LEVEL_KEYS[level])) if level else {}
+    raw = {**raw, **{key: value for key, value in section.items() if key not in ("evaluate", "points")}}
+    where = lambda key: f"{level}.{key}" if key in section else key  # noqa: E731  (the field a message names)
     presets = _mapping("presets", raw.get("presets") or {})
     preset = preset or raw.get("preset")
     if preset not in presets:
         raise SweepError(f"preset {preset!r} is not in the file's presets: {', '.join(presets) or '(none)'}")
     chosen = _check_keys(f"presets.{preset}", presets[preset] or {}, PRESET_KEYS)
-    stages = _stages("stages", raw.get("stages"))
+    stages = SCREENING_STAGES if level == "screening" else _stages(where("stages"), raw.get("stages"))
+    if level == "confirmation" and "evaluate" not in stages:
+        raise SweepError(f"{where('stages')}: the confirmation rolls its points out, so its stages end with evaluate; got {list(stages)!r}")
     sampler = raw.get("sampler", "grid")
     sampler = dict(sampler) if isinstance(sampler, dict) else {"name": sampler}
     if sampler.get("name") not in SAMPLERS:
@@ -263,18 +348,20 @@ def load_sweep(path: str | Path, preset: str | None = None, study: str | None = 
         raise SweepError("space: 'seed' is reserved (it is the seeds-per-point axis); rename the parameter")
     seeds = raw.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) != len(seeds):
-        raise SweepError(f"seeds must be a non-empty list of distinct integers >= 0; got {seeds!r}")
+        raise SweepError(f"{where('seeds')} must be a non-empty list of distinct integers >= 0; got {seeds!r}")
     if sampler["name"] == "tpe" and len(seeds) != 1:
         raise SweepError(f"sampler tpe runs each sampled point once: give one seed, got {seeds!r}")
-    objective = _check_keys("objective", raw.get("objective") or {}, ("metric", "direction"))
+    objective = _check_keys(where("objective"), raw.get("objective") or {}, ("metric", "direction"))
     direction = objective.get("direction", "maximize")
     if direction not in ("maximize", "minimize") or not isinstance(objective.get("metric"), str):
-        raise SweepError(f"objective needs metric (a logged scalar) and direction maximize|minimize; got {objective!r}")
+        raise SweepError(f"{where('objective')} needs metric (a logged scalar) and direction maximize|minimize; got {objective!r}")
+    if level == "screening":
+        check_probe_metric(objective["metric"])
     configs = {}
     for stage in FIT_STAGES:
         files = chosen.get(stage)
         files = [files] if isinstance(files, str) else files
-        if stage in _possible_stages(params, stages) and not files:
+        if stage in _possible_stages(params, stages, level) and not files:
             raise SweepError(f"presets.{preset}.{stage} must name the base config file(s) of the {stage} stage")
         configs[stage] = list(files or [])
     overrides = _stage_overrides("overrides", raw.get("overrides"))
@@ -290,28 +377,51 @@ def load_sweep(path: str | Path, preset: str | None = None, study: str | None = 
         raise SweepError(f"plot must be one of {', '.join(PLOTS)}; got {plot!r}")
     if (only_points is not None or only_seeds is not None) and sampler["name"] != "grid":
         raise SweepError("--points and --seeds pick cells of a grid; this sweep's sampler is tpe")
-    if only_points is not None:
-        labels = [point_label(p) for p in grid_params(params)]
-        unknown = [p for p in only_points if p not in labels]
-        if unknown or not only_points:
-            raise SweepError(f"--points: unknown point(s) {', '.join(unknown) or '(none given)'}; the grid's points: {', '.join(labels)}")
     if only_seeds is not None and (not only_seeds or any(s not in seeds for s in only_seeds)):
         raise SweepError(f"--seeds: {only_seeds} must be some of the file's seeds {seeds}")
-    return Sweep(
-        path=str(path), study=study or raw.get("study") or f"{path.stem}-{preset}", preset=preset, configs=configs,
-        evaluate=dict(_mapping(f"presets.{preset}.evaluate", chosen.get("evaluate") or {})),
-        stages=stages, overrides=overrides, space=params, seeds=tuple(seeds), metric=objective["metric"], direction=direction,
-        sampler=sampler, pruner=pruner, paper={str(k): v for k, v in (raw.get("paper") or {}).items()},
+    base = study or raw.get("study") or f"{path.stem}-{preset}"
+    evaluate = {**_mapping(f"presets.{preset}.evaluate", chosen.get("evaluate") or {}),
+                **_mapping(f"{level}.evaluate", section.get("evaluate") or {})}  # the confirmation's rollouts per trial
+    if level == "screening":  # no rollouts
+        evaluate = {}
+    sweep = Sweep(
+        path=str(path), study=f"{base}-{LEVEL_SUFFIX[level]}" if level else base, preset=preset, configs=configs,
+        evaluate=evaluate, stages=stages, overrides=overrides, space=params, seeds=tuple(seeds), metric=objective["metric"],
+        direction=direction, sampler=sampler, pruner=pruner, paper={str(k): v for k, v in (raw.get("paper") or {}).items()},
         description=str(raw.get("description", "")), plot=plot,
         only_points=tuple(only_points) if only_points is not None else None,
         only_seeds=tuple(only_seeds) if only_seeds is not None else None,
+        level=level or "", screening_study=f"{base}-{LEVEL_SUFFIX['screening']}" if level == "confirmation" else "",
     )
+    if level == "confirmation":
+        sweep = replace(sweep, selectors=_selectors(section.get("points", list(SELECTORS)), sweep))
+    if only_points is not None:
+        labels = [p.label for p in sweep.grid_points()]
+        unknown = [p for p in only_points if p not in labels]
+        if unknown or not only_points:
+            raise SweepError(f"--points: unknown point(s) {', '.join(unknown) or '(none given)'}; the "
+                             f"{f'{level} level' if level else 'grid'}'s points: {', '.join(labels)}")
+    return sweep
 
 
-def _possible_stages(params: tuple[Param, ...], stages: tuple[str, ...]) -> set[str]:
-    """Every stage some point may run (a choice may name its own stages)."""
+def _selectors(points: Any, sweep: Sweep) -> tuple[str, ...]:
+    """``confirmation.points``: among ``SELECTORS`` and the grid's labels."""
+    labels = [p.label for p in sweep.grid_points()]
+    if not isinstance(points, list) or not points:
+        raise SweepError(f"confirmation.points must be a non-empty list of {', '.join(SELECTORS)} or grid points; got {points!r}")
+    unknown = [str(p) for p in points if str(p) not in (*SELECTORS, *labels)]
+    if unknown:
+        raise SweepError(f"confirmation.points: unknown {', '.join(unknown)}; allowed: {', '.join(SELECTORS)} or a grid point "
+                         f"({', '.join(labels)})")
+    if "paper" in map(str, points) and paper_best(sweep.paper) is None:
+        raise SweepError("confirmation.points: 'paper' needs the paper's best point in the file's `paper` mapping, which has none")
+    return tuple(dict.fromkeys(map(str, points)))
+
+
+def _possible_stages(params: tuple[Param, ...], stages: tuple[str, ...], level: str | None = None) -> set[str]:
+    """Every stage some point may run (a choice may name its own stages; the screening only pretrains)."""
     possible = set(stages)
     for p in params:
         for choice in (p.choices or {}).values():
             possible.update(choice.get("stages", ()))
-    return possible
+    return possible & set(SCREENING_STAGES) if level == "screening" else possible

@@ -125,9 +125,13 @@ def scalars(log_dir: Path) -> dict[str, float]:
 
 
 def eval_metrics(path: Path) -> dict[str, float]:
-    """eval.json's overall success rate, under the name the training rollouts log it."""
-    overall = json.loads(path.read_text())["overall"]["success_rate"]
-    return {"rollout/success_mean": float(overall), "eval/success_rate": float(overall)}
+    """eval.json's overall success rate, under the name the training rollouts log it, and its rollouts
+    counted over every task (``eval/successes`` of ``eval/episodes``: the report's Wilson interval)."""
+    summary = json.loads(path.read_text())
+    overall = float(summary["overall"]["success_rate"])
+    tasks = summary["per_task"].values()
+    return {"rollout/success_mean": overall, "eval/success_rate": overall,
+            "eval/successes": float(sum(t["successes"] for t in tasks)), "eval/episodes": float(sum(t["episodes"] for t in tasks))}
 
 
 def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, trial: int, trial_id: int,

@@ -152,8 +152,10 @@ def open_study(sweep: Sweep, storage: optuna.storages.RDBStorage) -> optuna.Stud
                 f"study {sweep.study!r} in {redact(storage.url)} was created from a different sweep definition "
                 f"(differs in: {', '.join(fields)}); name another study (--study NAME or `study:` in the file) "
                 f"or delete it: optuna delete-study --study-name {sweep.study} --storage {redact(storage.url)}")
-        # Report metadata may be edited between runs.
+        # Report metadata may be edited between runs; a confirmation's chosen points add up over its runs.
+        chosen = {**study.user_attrs.get("chosen", {}), **sweep.chosen}
         for key, value in {"paper": sweep.paper, "plot": sweep.plot, "description": sweep.description,
-                           "sweep_file": sweep.path, "space": [p.name for p in sweep.space]}.items():
+                           "sweep_file": sweep.path, "space": [p.name for p in sweep.space], "level": sweep.level,
+                           "screening_study": sweep.screening_study, "chosen": chosen}.items():
             study.set_user_attr(key, value)
     return study

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from lightning.pytorch import Trainer
+from lightning.pytorch import Callback, Trainer
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from lift3dvla.data import GeometryDataModule
@@ -85,6 +85,27 @@ def test_a_few_hundred_steps_lower_the_validation_loss(small_store_dir, tmp_path
     trainer.fit(module, datamodule=dm)
     after = trainer.validate(module, datamodule=dm, verbose=False)[0]["val/loss"]
     assert after < 0.5 * before, (before, after)
+
+
+def test_the_data_workers_group_each_batch_as_the_model_does(small_store_dir, tmp_path):
+    class Batches(Callback):
+        def __init__(self) -> None:
+            self.seen: list[dict] = []
+
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+            self.seen.append(batch)
+
+    module, dm, batches = tiny_module(), datamodule(small_store_dir, num_workers=1), Batches()
+    dm.setup("fit")
+    assert "frames" not in next(iter(dm.train_dataloader()))  # only once the model says how
+    trainer = Trainer(accelerator="cpu", max_steps=2, logger=False, enable_checkpointing=False, callbacks=[batches],
+                      enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0, default_root_dir=tmp_path)
+    trainer.fit(module, datamodule=dm)
+    assert len(batches.seen) == 2
+    for batch in batches.seen:  # what the step would otherwise compute itself, to the bit
+        expected = module.model.group(batch["point_cloud"], batch["next_point_cloud"])
+        for got, want in zip(batch["frames"], expected, strict=True):
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
 def test_clouds_smaller_than_the_tokenizer_fail_before_training(small_store_dir, tmp_path):

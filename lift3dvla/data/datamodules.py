@@ -9,11 +9,13 @@ for LightningCLI.
 from __future__ import annotations
 
 import zlib
+from functools import partial
+from typing import Any, Callable
 
 import numpy as np
 import torch
 from lightning.pytorch import LightningDataModule
-from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
+from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler, default_collate
 
 from lift3dvla.data.augment import augment_scene, check_augmentation
 from lift3dvla.data.datasets import ActionChunkDataset, GeometryPairDataset
@@ -114,6 +116,7 @@ class _DemoDataModule(LightningDataModule):
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
+            collate_fn=self._collate(),
             shuffle=train and sampler is None,
             sampler=sampler,
             generator=generator,
@@ -124,6 +127,9 @@ class _DemoDataModule(LightningDataModule):
 
     def _train_sampler(self, dataset: Dataset, generator: torch.Generator) -> WeightedRandomSampler | None:
         return None
+
+    def _collate(self) -> Callable[[list], Any] | None:
+        return None  # the DataLoader's default_collate
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_dataset, train=True)
@@ -155,6 +161,10 @@ class GeometryDataModule(_DemoDataModule):
     ) -> None:
         super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points)
         self.frame_gap = frame_gap
+        # Set by the model before the loaders are built (GC-MAE: its FrameGrouping): a callable
+        # (point_cloud, next_point_cloud) -> grouped frames, run on each collated batch in the
+        # DataLoader workers, its result under "frames"; None: the batch holds the clouds only.
+        self.grouping: Callable[[torch.Tensor, torch.Tensor], Any] | None = None
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_dataset is not None:
@@ -162,6 +172,16 @@ class GeometryDataModule(_DemoDataModule):
         train, val = self._open_stores()
         self.train_dataset = GeometryPairDataset(self.stores, train, self.frame_gap)
         self.val_dataset = GeometryPairDataset(self.stores, val, self.frame_gap) if any(val) else []
+
+    def _collate(self) -> Callable[[list], Any] | None:
+        return None if self.grouping is None else partial(_collate_and_group, self.grouping)
+
+
+def _collate_and_group(grouping: Callable[[torch.Tensor, torch.Tensor], Any], items: list[dict]) -> dict:
+    """default_collate, then ``grouping`` of the batch's clouds under "frames" (in the worker)."""
+    batch = default_collate(items)
+    batch["frames"] = grouping(batch["point_cloud"], batch["next_point_cloud"])
+    return batch
 
 
 class ActionChunkDataModule(_DemoDataModule):

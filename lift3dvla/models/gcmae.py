@@ -7,7 +7,9 @@ decoder, per-group Chamfer L2 losses, L = L_static + lambda * L_dynamic.
 
 from __future__ import annotations
 
+import copy
 import math
+from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import torch
@@ -17,6 +19,8 @@ from torch import nn
 from lift3dvla.geometry import chamfer_l2, gather_groups, gather_points, knn_group
 from lift3dvla.models.encoder import LiftedPointEncoder
 from lift3dvla.models.masking import MaskType, TokenMask, mask_tokens, num_masked_tokens
+from lift3dvla.models.tokenizer import group_points
+from lift3dvla.models.workspace import WorkspaceNormalization
 
 Objective = Literal["full", "static", "dynamic"]
 OBJECTIVES = ("full", "static", "dynamic")
@@ -57,6 +61,26 @@ class GroupedFrames(NamedTuple):
     centers: torch.Tensor
     neighborhoods: torch.Tensor
     future: torch.Tensor
+
+
+@dataclass(frozen=True)
+class FrameGrouping:
+    """``GCMAEModel.group`` as a small picklable callable, so that DataLoader workers can run it on each
+    batch (``lift3dvla.data.GeometryDataModule.grouping``): the encoder's workspace transform and its
+    tokenizer's sizes, no learnable part. (points, next_points) (B, N, 3) world frame -> GroupedFrames
+    in workspace units; ``future`` holds, for every centre of frame t, its k nearest points of frame
+    t + d relative to that centre."""
+
+    workspace: WorkspaceNormalization
+    num_groups: int
+    group_size: int
+    fps_start: int | None
+
+    def __call__(self, points: torch.Tensor, next_points: torch.Tensor) -> GroupedFrames:
+        points, next_points = self.workspace(points), self.workspace(next_points)
+        centers, neighborhoods = group_points(points, self.num_groups, self.group_size, self.fps_start)
+        future, _ = knn_group(next_points, centers, self.group_size)
+        return GroupedFrames(centers, neighborhoods, future)
 
 
 class GCMAEOutput(NamedTuple):
@@ -171,18 +195,16 @@ class GCMAEModel(nn.Module):
         """The encoder sees the visible tokens only. tokens, positions: (B, G, D) -> (B, V, D)."""
         return self.encoder.encode_tokens(gather_points(tokens, mask.visible), gather_points(positions, mask.visible)).tokens
 
-    def group(self, points: torch.Tensor, next_points: torch.Tensor) -> GroupedFrames:
-        """The geometry GC-MAE needs, with no learnable part (it can run in data workers).
+    def frame_grouping(self, for_workers: bool = False) -> FrameGrouping:
+        """The geometry GC-MAE needs, as a callable with no learnable part (see ``FrameGrouping``).
+        for_workers: with a CPU copy of the workspace transform, for DataLoader workers."""
+        tokenizer, workspace = self.encoder.tokenizer, self.encoder.workspace
+        workspace = copy.deepcopy(workspace).cpu() if for_workers else workspace
+        return FrameGrouping(workspace, tokenizer.num_groups, tokenizer.group_size, tokenizer.fps_start)
 
-        points, next_points: (B, N, 3) world-frame clouds at t and t + d -> GroupedFrames in the
-        encoder's workspace units; ``future`` holds, for every centre of frame t, its k nearest points
-        of frame t + d relative to that centre.
-        """
-        encoder = self.encoder
-        points, next_points = encoder.normalize_points(points), encoder.normalize_points(next_points)
-        centers, neighborhoods = encoder.tokenizer.group(points)
-        future, _ = knn_group(next_points, centers, encoder.tokenizer.group_size)
-        return GroupedFrames(centers, neighborhoods, future)
+    def group(self, points: torch.Tensor, next_points: torch.Tensor) -> GroupedFrames:
+        """(B, N, 3) world-frame clouds at t and t + d -> GroupedFrames (``FrameGrouping``)."""
+        return self.frame_grouping()(points, next_points)
 
     def forward_grouped(
         self, frames: GroupedFrames, camera_to_world: torch.Tensor | None = None, generator: torch.Generator | None = None

@@ -18,6 +18,20 @@ class PointTokens(NamedTuple):
     neighborhoods: torch.Tensor
 
 
+def group_points(points: torch.Tensor, num_groups: int, group_size: int, fps_start: int | None = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The tokenizer's grouping, with no learnable part: ``num_groups`` FPS centres (from ``fps_start``;
+    None: random) and their ``group_size`` nearest points relative to them. (B, N, 3) -> centers
+    (B, G, 3), neighborhoods (B, G, k, 3)."""
+    n = points.shape[1] if points.dim() == 3 else 0
+    if num_groups > n:
+        raise ValueError(f"num_groups={num_groups} is larger than the cloud's {n} points; use num_groups <= {n}")
+    if group_size > n:
+        raise ValueError(f"group_size={group_size} is larger than the cloud's {n} points; use group_size <= {n}")
+    centers = gather_points(points, farthest_point_sample(points, num_groups, fps_start))
+    neighborhoods, _ = knn_group(points, centers, group_size)
+    return centers, neighborhoods
+
+
 class PointGroupEmbed(nn.Module):
     """A mini-PointNet shared by all groups (as Point-MAE's group encoder): per-point MLP, max-pool over the
     group, then a normalised projection to the encoder width. (B, G, k, 3) -> (B, G, D).
@@ -65,14 +79,7 @@ class PointTokenizer(nn.Module):
 
     def group(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, 3) -> centers (B, G, 3), neighborhoods (B, G, k, 3)."""
-        n = points.shape[1] if points.dim() == 3 else 0
-        if self.num_groups > n:
-            raise ValueError(f"num_groups={self.num_groups} is larger than the cloud's {n} points; use num_groups <= {n}")
-        if self.group_size > n:
-            raise ValueError(f"group_size={self.group_size} is larger than the cloud's {n} points; use group_size <= {n}")
-        centers = gather_points(points, farthest_point_sample(points, self.num_groups, self.fps_start))
-        neighborhoods, _ = knn_group(points, centers, self.group_size)
-        return centers, neighborhoods
+        return group_points(points, self.num_groups, self.group_size, self.fps_start)
 
     def forward(self, points: torch.Tensor) -> PointTokens:
         centers, neighborhoods = self.group(points)

@@ -6,14 +6,16 @@ import torch
 from lightning.pytorch import LightningModule
 
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.gcmae import DecoderPositions, GCMAEModel, GCMAEOutput, Objective, fit_reference_shape
+from lift3dvla.models.gcmae import DecoderPositions, GCMAEModel, GCMAEOutput, GroupedFrames, Objective, fit_reference_shape
 from lift3dvla.models.masking import MaskType
 from lift3dvla.training.optim import adamw_cosine
 
 
 class GCMAE(LightningModule):
     """GC-MAE pretraining. Batches are dicts with ``point_cloud`` and ``next_point_cloud`` (B, N, 3) world frame
-    and ``camera_to_world`` (B, 4, 4) (``lift3dvla.data.GeometryDataModule``).
+    and ``camera_to_world`` (B, 4, 4) (``lift3dvla.data.GeometryDataModule``), and ``frames``, their
+    ``GroupedFrames``, where the data module's workers group them (``setup`` hands it the model's
+    ``frame_grouping``: FPS and kNN then run beside the training step, not in it).
 
     Args:
         encoder: the lifted encoder; its ``trainable`` declares what learns (LoRA + tokenizer for a
@@ -70,21 +72,27 @@ class GCMAE(LightningModule):
                 f"data num_points={num_points} is smaller than the tokenizer's num_groups={tokenizer.num_groups} "
                 f"or group_size={tokenizer.group_size}; use num_points >= {max(tokenizer.num_groups, tokenizer.group_size)}"
             )
+        if hasattr(datamodule, "grouping"):  # FPS and kNN in the DataLoader workers, off the training step
+            datamodule.grouping = self.model.frame_grouping(for_workers=True)
 
     def on_train_start(self) -> None:
         # Once per run: a resumed run keeps the shape its checkpoint holds.
         if bool((self.model.reference_shape == 0).all()):
             groups = []
             for _, batch in zip(range(self.hparams.reference_batches), self.trainer.train_dataloader):
-                points, next_points = batch["point_cloud"].to(self.device), batch["next_point_cloud"].to(self.device)
-                groups.append(self.model.group(points, next_points).neighborhoods.flatten(0, 1))
+                batch = self.transfer_batch_to_device(batch, self.device, 0)
+                groups.append(self._frames(batch).neighborhoods.flatten(0, 1))
             self.model.reference_shape.copy_(fit_reference_shape(torch.cat(groups), steps=self.hparams.reference_steps))
 
     def forward(self, batch: dict) -> GCMAEOutput:
         return self.model(batch["point_cloud"], batch["next_point_cloud"], batch.get("camera_to_world"))
 
+    def _frames(self, batch: dict) -> GroupedFrames:
+        """The batch's grouped frames: from the DataLoader workers where they ran it, else grouped here."""
+        return batch["frames"] if "frames" in batch else self.model.group(batch["point_cloud"], batch["next_point_cloud"])
+
     def _common_step(self, batch: dict, stage: str) -> GCMAEOutput:
-        frames = self.model.group(batch["point_cloud"], batch["next_point_cloud"])
+        frames = self._frames(batch)
         out = self.model.forward_grouped(frames, batch.get("camera_to_world"))
         metrics = {f"{stage}/loss": out.loss, f"{stage}/static": out.static, f"{stage}/dynamic": out.dynamic}
         if stage != "train":  # what trivial predictors score on the same groups

@@ -2,6 +2,7 @@
 in bf16-mixed.
 
     python benchmarks/train.py --stage gcmae|vla [--data DIR --tasks reach] [--steps 30] [--batch 32] [--threads 1]
+    python benchmarks/train.py --stage gcmae --backbone vit_small_patch16_224 --depth 12   # a larger CPU encoder
 
 ``samples_per_s``: Lightning's fit loop (DataLoader over the zarr store, tokenising, logging to
 TensorBoard) timed after warm-up. ``bare_samples_per_s``: the same model's optimiser step
@@ -70,9 +71,12 @@ def collect_store(out: str, tasks: str) -> None:
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
 
 
+ENCODER: dict = {}  # --backbone / --depth: the GC-MAE encoder's (default: the CPU preset's)
+
+
 def build_module(stage: str, datamodule) -> GCMAE | LayerwiseVLA:
     if stage == "gcmae":
-        return GCMAE()
+        return GCMAE(encoder=LiftedPointEncoder(**ENCODER))
     # The CPU preset on a frozen CPU-size encoder.
     return LayerwiseVLA(**preset_model_args("policy/vla-cpu.yaml", LayerwiseVLA, encoder=LiftedPointEncoder(trainable="none"),
                                             state_dim=datamodule.state_dim, action_dim=datamodule.action_dim))
@@ -158,7 +162,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads (default: torch's); 1 where other work holds the cores, whose "
                              "descheduled threads stall every parallel op (2 threads took 4.5x as long as 1 here)")
+    parser.add_argument("--backbone", help="GC-MAE: the encoder's timm ViT (default: the CPU preset's vit_tiny_patch16_224)")
+    parser.add_argument("--depth", type=int, help="GC-MAE: the encoder's number of ViT blocks (default: the CPU preset's 6)")
     args = parser.parse_args()
+    ENCODER.update({key: value for key, value in (("backbone", args.backbone), ("depth", args.depth)) if value is not None})
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -174,7 +181,7 @@ def main() -> None:
         bf16_fit = fit_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
     bare, bf16_bare = size / step_ms["fp32"] * 1000, size / step_ms["bf16"] * 1000
     report({
-        "stage": args.stage, "batch": args.batch, "steps": args.steps, "threads": torch.get_num_threads(),
+        "stage": args.stage, "batch": args.batch, "steps": args.steps, "threads": torch.get_num_threads(), **ENCODER,
         "samples_per_s": fit, "bare_samples_per_s": bare, "ratio": fit / bare,
         "bf16_native": cpu_bf16_support().native, "bare_step_ms": step_ms["fp32"], "bf16_bare_step_ms": step_ms["bf16"],
         "plain_bf16_bare_step_ms": step_ms["plain_bf16"], "bf16_speedup": step_ms["fp32"] / step_ms["bf16"],

@@ -21,7 +21,7 @@ if [ ! -f "$OUT" ]; then
   log "fit the layer-wise VLA on $TASKS"
   "${CLI[@]}" fit -c configs/policy/vla-cpu.yaml --model.init_args.encoder_path "$ENCODER" \
     --data.init_args.data_dir "$DATA" --data.init_args.tasks "$TASKS" \
-    --trainer.logger.init_args.version "$VERSION" --trainer.enable_progress_bar false --ckpt_path last
+    --trainer.logger.init_args.version "$VERSION" --trainer.enable_progress_bar false --trainer.plugins null --ckpt_path last  # float32, as the earlier row
   log "eval the final checkpoint: 20 rollouts x 3 seeds per task"
   "${CLI[@]}" eval --ckpt "runs/policy-vla-cpu/$VERSION/checkpoints/last.ckpt" --tasks "$TASKS" --episodes 20 \
     --seeds 0,1,2 --workers 2 --out "$OUT" --no-progress

@@ -36,7 +36,7 @@ gcmae() {  # gcmae VERSION [overrides...]: one resumable GC-MAE fit into runs/gc
   if [ ! -f "runs/gcmae-cpu/$version/done" ]; then
     log "GC-MAE $version"
     "${CLI[@]}" fit -c configs/gcmae/cpu.yaml --data.init_args.data_dir "$DATA" --trainer.logger.init_args.version "$version" \
-      --trainer.enable_progress_bar false "$@" --ckpt_path last
+      --trainer.enable_progress_bar false --trainer.plugins null "$@" --ckpt_path last  # float32, as recorded
     touch "runs/gcmae-cpu/$version/done"
   fi
 }
@@ -54,7 +54,7 @@ policy() {  # policy VERSION TASK [overrides...]: a resumable mlp-cpu fit into r
     log "fit policy $version"
     "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml --data.init_args.data_dir "$DATA" --data.init_args.tasks "$task" \
       --model.init_args.pooling encoder --model.init_args.lr_schedule constant \
-      --trainer.logger.init_args.version "$version" --trainer.enable_progress_bar false "$@" --ckpt_path last
+      --trainer.logger.init_args.version "$version" --trainer.enable_progress_bar false --trainer.plugins null "$@" --ckpt_path last
     touch "runs/policy-mlp-cpu/$version/done"
   fi
 }

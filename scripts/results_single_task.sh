@@ -19,7 +19,8 @@
 # the demonstrations and their split stay fixed). Runs: runs/policy-mlp-cpu/<prefix><row>-<task>[-s<seed>]
 # (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json, their validation curves
 # $RESULTS_OUT/<prefix>val-curves.csv. Rerunning skips what is done; fits
-# resume from last.ckpt.
+# resume from last.ckpt. Fits run in float32 (--trainer.plugins null: the preset's bf16 plugin off), as
+# every cell recorded so far did.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-.venv/bin/python}
@@ -106,7 +107,7 @@ for task in ${TASKS//,/ }; do
         log "fit $name"
         "${CLI[@]}" fit -c "$PRESET" -c configs/policy/val-curves.yaml "${args[@]}" \
           --data.init_args.data_dir "$DATA" --data.init_args.tasks "$task" --trainer.logger.init_args.version "$name" \
-          --seed_everything "$seed" --trainer.enable_progress_bar false --ckpt_path last
+          --seed_everything "$seed" --trainer.enable_progress_bar false --trainer.plugins null --ckpt_path last
         touch "$run/done"
       fi
       json="$OUT/$name.json"

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
+import yaml
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.callbacks import EMAWeightAveraging
 from lightning.pytorch.cli import LightningCLI
@@ -26,6 +28,8 @@ from lift3dvla.policies import MLPPolicy, VLAPolicy
 from lift3dvla.training import GCMAE, LayerwiseVLA, SingleTaskPolicy
 from lift3dvla.training import precision as precision_module
 from lift3dvla.training.precision import Bf16Support, Bf16WhereSupported, cpu_bf16_autocast, cpu_bf16_support, cpu_flags
+
+ROOT = Path(__file__).resolve().parents[1]
 
 log = logging.getLogger(__name__)
 BF16 = torch.bfloat16
@@ -173,6 +177,20 @@ def test_the_plugin_parses_from_a_preset_through_lightning_cli(small_store_dir, 
     ], run=False)
     assert isinstance(cli.trainer.precision_plugin, Bf16WhereSupported)
     assert cli.trainer.precision == ("bf16-mixed" if cpu_bf16_support().native else "32-true")
+
+
+@pytest.mark.parametrize("preset", ["configs/gcmae/cpu.yaml", "configs/policy/mlp-cpu.yaml", "configs/policy/vla-cpu.yaml"])
+def test_the_cpu_presets_train_in_bf16_where_the_cpu_has_it_and_plugins_null_is_float32(preset, tmp_path):
+    """The CPU presets' trainer settings (accelerator, devices, plugins) built as LightningCLI builds them."""
+    from jsonargparse import ArgumentParser
+
+    settings = {key: yaml.safe_load((ROOT / preset).read_text())["trainer"].get(key) for key in ("accelerator", "devices", "plugins")}
+    parser = ArgumentParser()
+    parser.add_class_arguments(Trainer, "trainer", fail_untyped=False)
+    quiet = {"logger": False, "enable_checkpointing": False, "default_root_dir": str(tmp_path)}
+    for override, want in ((settings, "bf16-mixed" if cpu_bf16_support().native else "32-true"), ({**settings, "plugins": None}, "32-true")):
+        trainer = parser.instantiate_classes(parser.parse_object({"trainer": {**override, **quiet}})).trainer
+        assert trainer.precision == want, (preset, override)
 
 
 # --- losses in float32 under autocast -------------------------------------------------------------

@@ -8,6 +8,10 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
+  # bf16-mixed where this CPU has bf16 instructions (AMX-BF16, AVX512-BF16), float32 elsewhere; the log
+  # says which (lift3dvla/training/precision.py). --trainer.plugins null: float32 everywhere.
+  plugins:
+    - class_path: lift3dvla.training.precision.Bf16WhereSupported
   max_steps: 2000
   max_epochs: -1
   log_every_n_steps: 10

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,7 @@ from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.evaluation import load_policy
 from lift3dvla.models import LiftedPointEncoder
 from lift3dvla.models.language import LLMConfig, build_llm
+from lift3dvla.models.prefix_cache import PrefixCache
 from lift3dvla.models.vla import ActionLayersConfig, DiffusionConfig, LayerwiseActionModel, action_layers, step_groups
 from lift3dvla.policies import VLAPolicy
 from lift3dvla.training import LayerwiseVLA
@@ -126,12 +128,28 @@ def test_ddim_four_steps_returns_the_overfit_training_action():
     assert before > 0.2 and after < 0.06, (before, after)
 
 
-def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once():
+def _gqa_action_model() -> LayerwiseActionModel:
+    """A LLaMA with 4 query heads sharing 2 key/value heads (as LLaMA-2 70B / LLaMA-3 share them)."""
+    from transformers import LlamaConfig, LlamaModel
+
+    config = LlamaConfig(vocab_size=16, hidden_size=32, intermediate_size=64, num_hidden_layers=4, num_attention_heads=4,
+                         num_key_value_heads=2, max_position_embeddings=128)
+    return LayerwiseActionModel(LlamaModel(config), state_dim=4, action_dim=3, layers=ActionLayersConfig(2, 2))
+
+
+@pytest.mark.parametrize("build", [partial(tiny_action_model, num_layers=4, horizon=4, count=2, stride=2),
+                                   partial(tiny_action_model, num_layers=5, horizon=4, count=4, stride=1), _gqa_action_model],
+                         ids=["layers-2-4", "layers-2-3-4-5", "grouped-kv-heads"])
+def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once(build):
     torch.manual_seed(0)
-    model = tiny_action_model(num_layers=4, horizon=4, count=2, stride=2).eval()
+    model = build().eval()
     prefix = torch.randn(3, 20, 32)
     lengths: list[int] = []
-    hook = model.llm.layers[0].register_forward_hook(lambda m, i, o: lengths.append(i[0].shape[1]))
+
+    def tokens(module, inputs, output) -> None:  # (B, T, D) or, in the cache, (B T, D)
+        lengths.append(inputs[0].numel() // (len(prefix) * inputs[0].shape[-1]))
+
+    hook = model.llm.layers[0].self_attn.k_proj.register_forward_hook(tokens)
     cached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=True)
     cached_lengths, lengths[:] = list(lengths), []
     uncached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=False)
@@ -139,6 +157,22 @@ def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once():
     torch.testing.assert_close(cached, uncached, atol=1e-5, rtol=1e-5)
     assert cached_lengths == [25, 5, 5, 5] and lengths == [25] * 4  # the prefix ran once
     assert cached.abs().max() <= 1.0  # samples stay in the normaliser's range
+
+
+def test_prefix_cache_steps_match_full_passes_layer_by_layer():
+    """Every action layer's suffix rows, at every step, against a full pass over [prefix | that suffix]."""
+    torch.manual_seed(0)
+    model = tiny_action_model(num_layers=4, horizon=4, count=2, stride=2).eval()
+    prefix, suffixes = torch.randn(2, 20, 32), torch.randn(3, 2, 5, 32)
+    cache = PrefixCache(model.llm, model.layers, prefix_length=20, suffix_length=5)
+    with pytest.raises(RuntimeError, match="before prefill"):
+        cache.step(suffixes[0])
+    with torch.no_grad():
+        for step, suffix in enumerate(suffixes):
+            rows = cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix)
+            full = model.llm(inputs_embeds=torch.cat([prefix, suffix], dim=1), output_hidden_states=True).hidden_states
+            for layer, got in zip(model.layers, rows):
+                torch.testing.assert_close(got, full[layer][:, 20:], atol=1e-5, rtol=1e-5)
 
 
 def _save_tiny_llama(folder: Path, words: list[str]) -> None:

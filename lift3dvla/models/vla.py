@@ -3,7 +3,8 @@ action steps (METHOD.md, "Layer-wise temporal action model").
 
 Sequence (one forward pass): [instruction tokens | point tokens (| image tokens) | state] = the prefix,
 then [diffusion timestep | H noisy action tokens] = the suffix. Attention is causal, so the prefix never
-sees the suffix: at inference its key/value cache is computed once and reused by every denoising step.
+sees the suffix: at inference its keys and values are computed once and reused by every denoising step
+(``prefix_cache.PrefixCache``).
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from dataclasses import dataclass
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
-from transformers import DynamicCache, LlamaModel
+from transformers import LlamaModel
 
 from lift3dvla.models.heads import masked_mse
+from lift3dvla.models.prefix_cache import PrefixCache
 
 
 @dataclass(frozen=True)
@@ -138,24 +140,23 @@ class LayerwiseActionModel(nn.Module):
         """(B, S) normalised state -> (B, 1, D)."""
         return self.state_proj(state)[:, None]
 
-    def suffix(self, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        """(B, H, A), (B,) -> (B, 1 + H, D): the timestep token, then one token per noisy action step."""
+    def suffix(self, noisy_actions: torch.Tensor, timestep_tokens: torch.Tensor) -> torch.Tensor:
+        """(B, H, A), (B, D) from ``timestep_embed`` -> (B, 1 + H, D): the timestep token, then one token
+        per noisy action step."""
         actions = self.action_proj(noisy_actions) + self.action_step_embed
-        return torch.cat([self.timestep_embed(timesteps)[:, None], actions], dim=1)
+        return torch.cat([timestep_tokens[:, None], actions], dim=1)
 
-    def heads_from_hidden(self, hidden_states: tuple[torch.Tensor, ...], offset: int) -> torch.Tensor:
-        """Noise (B, H, A) from the LLM's hidden states (L + 1 of them, index l = layer l's output); the
-        action tokens start at ``offset`` in each."""
-        parts = []
-        for layer, group, head in zip(self.layers, self.groups, self.heads):
-            parts.append(head(hidden_states[layer][:, offset + group.start : offset + group.stop]))
+    def action_heads(self, hidden: list[torch.Tensor]) -> torch.Tensor:
+        """Noise (B, H, A) from the suffix rows (B, 1 + H, D) after each action layer (``self.layers``
+        order): head i reads its step group's action tokens from layer i."""
+        parts = [head(rows[:, 1 + group.start : 1 + group.stop]) for rows, group, head in zip(hidden, self.groups, self.heads)]
         return torch.cat(parts, dim=1)
 
     def forward(self, prefix: torch.Tensor, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
         """Predicted noise (B, H, A), one pass over prefix + suffix."""
-        sequence = torch.cat([prefix, self.suffix(noisy_actions, timesteps)], dim=1)
+        sequence = torch.cat([prefix, self.suffix(noisy_actions, self.timestep_embed(timesteps))], dim=1)
         out = self.llm(inputs_embeds=sequence, output_hidden_states=True, use_cache=False)
-        return self.heads_from_hidden(out.hidden_states, prefix.shape[1] + 1)
+        return self.action_heads([out.hidden_states[layer][:, prefix.shape[1] :] for layer in self.layers])
 
     def loss(self, prefix: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """DDPM noise-prediction MSE averaged over the H steps (and the valid ones of ``mask`` (B, H))."""
@@ -168,24 +169,24 @@ class LayerwiseActionModel(nn.Module):
     def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool | None = None) -> torch.Tensor:
         """Actions (B, H, A) by DDIM from Gaussian noise.
 
-        With ``use_cache`` (None: the diffusion config's) the first step runs the whole sequence once and keeps the prefix's key/value
-        cache; every later step runs only the 1 + H suffix tokens against it (the prefix is causal, so
-        its keys and values do not depend on the suffix)."""
+        With ``use_cache`` (None: the diffusion config's) the first step runs the whole sequence once and
+        keeps every layer's prefix keys and values (``PrefixCache``); every later step runs only the 1 + H
+        suffix tokens against them (the prefix is causal, so its keys and values do not depend on the
+        suffix). Without, every step is a full ``forward``: the reference the cache must match."""
         use_cache = self.use_cache if use_cache is None else use_cache
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(self.inference_steps, device=prefix.device)
         shape = (len(prefix), self.horizon, self.action_dim)
         x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
         x = x.to(device=prefix.device, dtype=prefix.dtype)
-        cache = DynamicCache(config=self.llm.config) if use_cache else None
+        cache = PrefixCache(self.llm, self.layers, prefix.shape[1], 1 + self.horizon) if use_cache else None
+        if cache is not None:
+            tokens = self.timestep_embed(scheduler.timesteps)  # steps D: the chunk's timestep tokens at once
         for step, t in enumerate(scheduler.timesteps):
-            timesteps = t.expand(len(prefix)).to(prefix.device)
-            if cache is None or step == 0:
-                sequence, offset = torch.cat([prefix, self.suffix(x, timesteps)], dim=1), prefix.shape[1] + 1
+            if cache is None:
+                noise = self(prefix, x, t.expand(len(prefix)))
             else:
-                sequence, offset = self.suffix(x, timesteps), 1
-            out = self.llm(inputs_embeds=sequence, cache=cache, use_cache=cache is not None, output_hidden_states=True)
-            if cache is not None:
-                cache.crop(prefix.shape[1] - cache.get_seq_length())  # back to the prefix alone
-            x = scheduler.step(self.heads_from_hidden(out.hidden_states, offset), t, x).prev_sample
+                suffix = self.suffix(x, tokens[step].expand(len(prefix), -1))
+                noise = self.action_heads(cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix))
+            x = scheduler.step(noise, t, x).prev_sample
         return x

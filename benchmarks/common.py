@@ -20,6 +20,21 @@ def median_ms(fn: Callable[[], object], repeats: int = 10, warmup: int = 2) -> f
     return statistics.median(times)
 
 
+def interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int = 10, warmup: int = 2) -> dict[str, float]:
+    """``median_ms`` of each of ``fns``, timed round-robin (one call of each per round), so that a load
+    change on a shared machine hits every one alike and their ratios hold."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - start) * 1000)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def report(result: dict) -> None:
     """Print the benchmark's result as one JSON object on the last line (floats rounded)."""
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()}))

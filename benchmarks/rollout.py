@@ -1,6 +1,6 @@
 """Rollout throughput: policy-driven env steps against the bare env, and two workers against one.
 
-    python benchmarks/rollout.py [--policy mlp|vla] [--task reach] [--steps 150] [--episodes 4]
+    python benchmarks/rollout.py [--policy mlp|vla] [--task reach] [--steps 150] [--episodes 4] [--chunk-only]
 
 ``env_steps_per_s``: the policy (``mlp``: lifted CPU encoder, LoRA r = 2, BatchNorm MLP; ``vla``: the
 frozen encoder and the CPU LayerwiseVLA of configs/policy/vla-cpu.yaml) stepping one env in this
@@ -9,9 +9,10 @@ policy / limit. ``workers2_speedup``: rollout throughput of ``lift3dvla.evaluati
 worker processes over 1 (pool start-up included). ``policy_latency_ms``: one planning call of ``act``
 (encoder + head) on one observation.
 
-With ``--policy vla`` also, for the action model alone on one observation's prefix:
-``chunk_cached_ms`` (4-step DDIM reusing the prefix's key/value cache), ``chunk_uncached_ms`` (4 full
-passes), ``full_forward_ms`` (one pass over prefix + suffix) and ``cached_over_forward`` (aim <= 1.6).
+With ``--policy vla`` also, for the action model alone on one observation's prefix, timed round-robin:
+``chunk_cached_ms`` (4-step DDIM reusing the prefix's keys and values, ``PrefixCache``),
+``chunk_uncached_ms`` (4 full passes), ``full_forward_ms`` (one pass over prefix + suffix) and
+``cached_over_forward`` (aim <= 1.3). ``--chunk-only`` (with ``--policy vla``) measures just these.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import torch
 from lightning.pytorch import Trainer
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import median_ms, preset_model_args, report  # noqa: E402
+from common import interleaved_median_ms, median_ms, preset_model_args, report  # noqa: E402
 
 from lift3dvla.envs import ACTION_DIM, DEFAULT_CROP_BOX, STATE_DIM, MetaWorldPointCloudEnv  # noqa: E402
 from lift3dvla.evaluation import evaluate  # noqa: E402
@@ -68,9 +69,10 @@ def vla_chunk_timings(policy: VLAPolicy, obs: dict) -> dict:
     model = policy.action_model
     prefix = policy.prefix(observation_batch(obs))
     noisy, t = torch.randn(1, model.horizon, model.action_dim), torch.tensor([99])
-    cached = median_ms(lambda: model.sample(prefix, use_cache=True), repeats=20)
-    uncached = median_ms(lambda: model.sample(prefix, use_cache=False), repeats=20)
-    forward = median_ms(lambda: model(prefix, noisy, t), repeats=20)
+    timings = interleaved_median_ms({"cached": lambda: model.sample(prefix, use_cache=True),
+                                     "uncached": lambda: model.sample(prefix, use_cache=False),
+                                     "forward": lambda: model(prefix, noisy, t)}, repeats=20)
+    cached, uncached, forward = timings["cached"], timings["uncached"], timings["forward"]
     return {"prefix_tokens": prefix.shape[1], "chunk_cached_ms": cached, "chunk_uncached_ms": uncached,
             "full_forward_ms": forward, "cached_over_forward": cached / forward, "uncached_over_forward": uncached / forward}
 
@@ -81,11 +83,19 @@ def main() -> None:
     parser.add_argument("--task", default="reach")
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--episodes", type=int, default=4, help="episodes per worker-count run (max 100 steps each)")
+    parser.add_argument("--chunk-only", action="store_true", help="with --policy vla: only the action model's chunk timings")
     args = parser.parse_args()
+    if args.chunk_only and args.policy != "vla":
+        parser.error(f"--chunk-only measures the VLA's action model: it needs --policy vla, got --policy {args.policy}")
     torch.manual_seed(0)
     module = build_policy(args.policy, args.task)
     policy = module.policy
     env = MetaWorldPointCloudEnv(args.task, **ENV)
+    if args.chunk_only:
+        obs, _ = env.reset(seed=1)
+        env.close()
+        report({"task": args.task, "threads": torch.get_num_threads(), "policy": args.policy, **vla_chunk_timings(policy, obs)})
+        return
     zero = np.zeros(ACTION_DIM, dtype=np.float32)
     limit = steps_per_s(env, lambda obs: zero, args.steps)
     policy.reset()

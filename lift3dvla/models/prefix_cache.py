@@ -63,6 +63,7 @@ class PrefixCache:
         positions = torch.arange(length, device=sequence.device)
         cos, sin = self.llm.rotary_emb(sequence, positions[None])  # 1 T d
         self.cos, self.sin = rotary_tables(cos, sin)  # 1 1 T d
+        self.suffix_cos, self.suffix_sin = self.cos[:, :, self.prefix_length :], self.sin[:, :, self.prefix_length :]
         # Suffix row i (position P + i) sees the prefix and suffix rows up to itself; an additive mask,
         # which SDPA takes without converting it per call.
         visible = positions[None] <= positions[self.prefix_length :, None]  # S T
@@ -73,41 +74,38 @@ class PrefixCache:
         self.keys = [sequence.new_empty(shape) for _ in range(self.depth)]
         self.values = [sequence.new_empty(shape) for _ in range(self.depth)]
 
-    def _layer(self, index: int, hidden: torch.Tensor, start: int, queries: int) -> torch.Tensor:
-        """Decoder layer ``index`` (0-based) over rows start..start+T of the sequence, (B, T, D) flattened
-        to (B T, D) (so each projection is one plain matrix product): their keys and values into the
-        buffers; (B queries, D): the last ``queries`` rows' outputs."""
+    def _layer(self, index: int, hidden: torch.Tensor, start: int, rows: int, queries: int, mask: torch.Tensor | None) -> torch.Tensor:
+        """Decoder layer ``index`` (0-based) over ``rows`` tokens of the sequence from ``start``, (B, rows, D)
+        flattened to (B rows, D) (each projection one plain matrix product): their keys and values into
+        the buffers; (B queries, D): the last ``queries`` rows' outputs, attending with ``mask`` (None:
+        causal over the whole sequence)."""
         layer: LlamaDecoderLayer = self.llm.layers[index]
         attn = layer.self_attn
-        batch, end = self.keys[index].shape[0], start + len(hidden) // self.keys[index].shape[0]
-        rows = end - start
+        keys, values = self.keys[index], self.values[index]
+        batch = len(keys)
         normed = rms_norm(layer.input_layernorm, hidden)
-        cos, sin = self.cos[:, :, start:end], self.sin[:, :, start:end]
-        heads = (batch, rows, -1, attn.head_dim)
-        self.keys[index][:, :, start:end] = rotate(attn.k_proj(normed).view(heads).transpose(1, 2), cos, sin)
-        self.values[index][:, :, start:end] = attn.v_proj(normed).view(heads).transpose(1, 2)
+        cos, sin = (self.cos, self.sin) if rows == keys.shape[2] else (self.suffix_cos, self.suffix_sin)
+        keys.narrow(2, start, rows).copy_(rotate(attn.k_proj(normed).view(batch, rows, -1, attn.head_dim).transpose(1, 2), cos, sin))
+        values.narrow(2, start, rows).copy_(attn.v_proj(normed).view(batch, rows, -1, attn.head_dim).transpose(1, 2))
         if queries < rows:  # the top layer's prefix rows: keys and values only
             hidden, normed = (rearrange(t, "(b t) d -> b t d", b=batch)[:, -queries:].flatten(0, 1) for t in (hidden, normed))
-            cos, sin = cos[:, :, -queries:], sin[:, :, -queries:]
+            cos, sin = self.suffix_cos, self.suffix_sin
         query = rotate(attn.q_proj(normed).view(batch, queries, -1, attn.head_dim).transpose(1, 2), cos, sin)  # B H Q d
-        causal = start == 0 and queries == rows  # the whole sequence: SDPA's own causal mask
-        out = F.scaled_dot_product_attention(
-            query, self.keys[index][:, :, :end], self.values[index][:, :, :end],
-            attn_mask=None if causal else self.suffix_mask[-queries:, :end], is_causal=causal,
-            scale=attn.scaling, enable_gqa=attn.num_key_value_groups > 1,
-        )  # B H Q d
+        out = F.scaled_dot_product_attention(query, keys, values, attn_mask=mask, is_causal=mask is None, scale=attn.scaling,
+                                             enable_gqa=attn.num_key_value_groups > 1)  # B H Q d
         hidden = hidden + attn.o_proj(out.transpose(1, 2).reshape(batch * queries, -1))
         return hidden + layer.mlp(rms_norm(layer.post_attention_layernorm, hidden))
 
     def _run(self, hidden: torch.Tensor, start: int) -> list[torch.Tensor]:
-        """(B, T, D) rows from ``start`` through the layers -> the suffix rows (B, S, D) after each of ``layers``."""
-        batch, outputs = len(hidden), {}
+        """(B, T, D) rows from ``start`` through the layers -> the suffix rows (B, S, D) after each of
+        ``layers``. The buffers always end with these rows, so attention reads them whole."""
+        (batch, rows, width), suffix, outputs = hidden.shape, self.suffix_length, {}
         hidden = hidden.flatten(0, 1)
         for index in range(self.depth):
-            top = index + 1 == self.depth
-            hidden = self._layer(index, hidden, start, self.suffix_length if top else len(hidden) // batch)
+            queries = suffix if index + 1 == self.depth else rows
+            hidden = self._layer(index, hidden, start, rows, queries, self.suffix_mask if queries == suffix else None)
             if index + 1 in self.layers:
-                outputs[index + 1] = hidden.view(batch, -1, hidden.shape[-1])[:, -self.suffix_length :]
+                outputs[index + 1] = hidden.view(batch, -1, width)[:, -suffix:]
         if self.depth == self.llm.config.num_hidden_layers:
             outputs[self.depth] = self.llm.norm(outputs[self.depth])
         return [outputs[layer] for layer in self.layers]

@@ -53,6 +53,7 @@ class PrefixCache:
 
     def __init__(self, llm: LlamaModel, layers: list[int], prefix_length: int, suffix_length: int) -> None:
         self.llm, self.layers, self.depth = llm, layers, max(layers)
+        self.decoder_layers: list[LlamaDecoderLayer] = list(llm.layers[: self.depth])
         self.prefix_length, self.suffix_length = prefix_length, suffix_length
         self.keys: list[torch.Tensor] = []
         self.values: list[torch.Tensor] = []
@@ -68,7 +69,7 @@ class PrefixCache:
         # which SDPA takes without converting it per call.
         visible = positions[None] <= positions[self.prefix_length :, None]  # S T
         self.suffix_mask = torch.zeros(visible.shape, dtype=sequence.dtype, device=sequence.device).masked_fill(~visible, float("-inf"))
-        attn = self.llm.layers[0].self_attn
+        attn = self.decoder_layers[0].self_attn
         kv_heads = self.llm.config.num_key_value_heads
         shape = (batch, kv_heads, length, attn.head_dim)
         self.keys = [sequence.new_empty(shape) for _ in range(self.depth)]
@@ -79,7 +80,7 @@ class PrefixCache:
         flattened to (B rows, D) (each projection one plain matrix product): their keys and values into
         the buffers; (B queries, D): the last ``queries`` rows' outputs, attending with ``mask`` (None:
         causal over the whole sequence)."""
-        layer: LlamaDecoderLayer = self.llm.layers[index]
+        layer = self.decoder_layers[index]
         attn = layer.self_attn
         keys, values = self.keys[index], self.values[index]
         batch = len(keys)

@@ -128,6 +128,17 @@ def test_ddim_four_steps_returns_the_overfit_training_action():
     assert before > 0.2 and after < 0.06, (before, after)
 
 
+@pytest.mark.parametrize("train_timesteps, inference_steps", [(100, 4), (100, 10), (50, 3), (10, 1)])
+def test_ddim_steps_are_diffusers_step_bitwise(train_timesteps, inference_steps):
+    model = tiny_action_model(count=1, diffusion=DiffusionConfig(train_timesteps=train_timesteps, inference_steps=inference_steps))
+    scheduler, x, noise = model.sample_scheduler, torch.randn(3, 4, 3) * 2, torch.randn(inference_steps, 3, 4, 3)
+    assert len(model.ddim.timesteps) == inference_steps
+    expected = got = x
+    for step, t in enumerate(scheduler.timesteps):
+        expected, got = scheduler.step(noise[step], t, expected).prev_sample, model.ddim(step, noise[step], got)
+        assert torch.equal(got, expected), (step, (got - expected).abs().max())
+
+
 def _gqa_action_model() -> LayerwiseActionModel:
     """A LLaMA with 4 query heads sharing 2 key/value heads (as LLaMA-2 70B / LLaMA-3 share them)."""
     from transformers import LlamaConfig, LlamaModel

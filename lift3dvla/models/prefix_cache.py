@@ -38,8 +38,10 @@ def rotate(x: torch.Tensor, cos: torch.Tensor, signed_sin: torch.Tensor) -> torc
 
 
 def rms_norm(norm: LlamaRMSNorm, x: torch.Tensor) -> torch.Tensor:
-    """``LlamaRMSNorm`` as one fused call (its eight small ops cost more than the math on a few tokens)."""
-    return F.rms_norm(x, norm.weight.shape, norm.weight, norm.variance_epsilon)
+    """``LlamaRMSNorm``'s own arithmetic (the same bits) without its module call and dtype round trips,
+    which cost more than the math on a few tokens; faster here than ``F.rms_norm``, a composite on CPU."""
+    x32 = x.float()
+    return norm.weight * (x32 * torch.rsqrt(x32.square().mean(-1, keepdim=True) + norm.variance_epsilon)).to(x.dtype)
 
 
 class PrefixCache:
@@ -111,9 +113,7 @@ class PrefixCache:
             outputs[self.depth] = self.llm.norm(outputs[self.depth])
         return [outputs[layer] for layer in self.layers]
 
-    # Inference mode, not just no_grad: no version counters or view tracking on the ~80 small ops a
-    # layer runs per suffix step; the returned rows are read-only inference tensors.
-    @torch.inference_mode()
+    @torch.no_grad()
     def prefill(self, sequence: torch.Tensor) -> list[torch.Tensor]:
         """The first step: (B, P + S, D) -> the suffix rows (B, S, D) after each of ``layers``."""
         if sequence.shape[1] != self.prefix_length + self.suffix_length:
@@ -121,7 +121,7 @@ class PrefixCache:
         self._setup(sequence)
         return self._run(sequence, 0)
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def step(self, suffix: torch.Tensor) -> list[torch.Tensor]:
         """A later step: (B, S, D) against the prefilled prefix -> (B, S, D) after each of ``layers``."""
         if not self.keys:

@@ -85,6 +85,31 @@ class TimestepEmbedding(nn.Module):
         return self.mlp(nn.functional.pad(features, (0, self.dim - 2 * half)))
 
 
+class DDIMSteps:
+    """``DDIMScheduler.step`` over the timesteps its ``set_timesteps`` chose (epsilon prediction, x_0
+    clipped, eta = 0: the sampler built here), with the factors sqrt(a_t), sqrt(1 - a_t), sqrt(a_prev),
+    sqrt(1 - a_prev) (a = alphas_cumprod) computed once, by diffusers' own float32 arithmetic, instead of
+    in ~20 small tensor ops at every step (~0.1 ms a step on the CPU preset, a few percent of a cached
+    chunk). The results are bitwise diffusers' (``tests/test_vla.py``)."""
+
+    def __init__(self, scheduler: DDIMScheduler) -> None:
+        config = scheduler.config
+        if config.prediction_type != "epsilon" or config.thresholding or not config.clip_sample:
+            raise ValueError("DDIMSteps covers epsilon prediction with clip_sample (no thresholding) only")
+        gap = config.num_train_timesteps // scheduler.num_inference_steps
+        self.timesteps, self.clip, self.factors = scheduler.timesteps, config.clip_sample_range, []
+        for t in scheduler.timesteps.tolist():
+            alpha = scheduler.alphas_cumprod[t]
+            alpha_prev = scheduler.alphas_cumprod[t - gap] if t - gap >= 0 else scheduler.final_alpha_cumprod
+            self.factors.append(tuple(f.item() for f in (alpha**0.5, (1 - alpha) ** 0.5, alpha_prev**0.5, (1 - alpha_prev) ** 0.5)))
+
+    def __call__(self, step: int, noise: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """x_t (B, H, A) and the predicted noise -> x_prev of step ``step`` (0: the first timestep)."""
+        alpha, beta, alpha_prev, beta_prev = self.factors[step]
+        original = ((x - beta * noise) / alpha).clamp(-self.clip, self.clip)
+        return alpha_prev * original + beta_prev * noise
+
+
 class LayerwiseActionModel(nn.Module):
     """Prefix embeddings + noisy actions -> predicted noise, each step group read from its own LLM layer.
 
@@ -131,6 +156,8 @@ class LayerwiseActionModel(nn.Module):
                         prediction_type="epsilon", clip_sample=True, clip_sample_range=1.0)
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule, timestep_spacing="trailing", set_alpha_to_one=True)
+        self.sample_scheduler.set_timesteps(inference_steps)
+        self.ddim = DDIMSteps(self.sample_scheduler)
 
     @property
     def width(self) -> int:
@@ -174,19 +201,18 @@ class LayerwiseActionModel(nn.Module):
         suffix tokens against them (the prefix is causal, so its keys and values do not depend on the
         suffix). Without, every step is a full ``forward``: the reference the cache must match."""
         use_cache = self.use_cache if use_cache is None else use_cache
-        scheduler = self.sample_scheduler
-        scheduler.set_timesteps(self.inference_steps, device=prefix.device)
+        timesteps = self.ddim.timesteps.to(prefix.device)
         shape = (len(prefix), self.horizon, self.action_dim)
         x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
         x = x.to(device=prefix.device, dtype=prefix.dtype)
         cache = PrefixCache(self.llm, self.layers, prefix.shape[1], 1 + self.horizon) if use_cache else None
         if cache is not None:
-            tokens = self.timestep_embed(scheduler.timesteps)  # steps D: the chunk's timestep tokens at once
-        for step, t in enumerate(scheduler.timesteps):
+            tokens = self.timestep_embed(timesteps)  # steps D: the chunk's timestep tokens at once
+        for step, t in enumerate(timesteps):
             if cache is None:
                 noise = self(prefix, x, t.expand(len(prefix)))
             else:
                 suffix = self.suffix(x, tokens[step].expand(len(prefix), -1))
                 noise = self.action_heads(cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix))
-            x = scheduler.step(noise, t, x).prev_sample
+            x = self.ddim(step, noise, x)
         return x

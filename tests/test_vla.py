@@ -20,7 +20,7 @@ from lift3dvla.data import ActionChunkDataModule
 from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.evaluation import load_policy
 from lift3dvla.models import LiftedPointEncoder
-from lift3dvla.models.language import LLMConfig, build_llm
+from lift3dvla.models.language import LLMConfig, add_llm_lora, build_llm
 from lift3dvla.models.prefix_cache import PrefixCache
 from lift3dvla.models.vla import ActionLayersConfig, DiffusionConfig, LayerwiseActionModel, action_layers, step_groups
 from lift3dvla.policies import VLAPolicy
@@ -148,9 +148,20 @@ def _gqa_action_model() -> LayerwiseActionModel:
     return LayerwiseActionModel(LlamaModel(config), state_dim=4, action_dim=3, layers=ActionLayersConfig(2, 2))
 
 
+def _lora_action_model() -> LayerwiseActionModel:
+    """LoRA on the attention projections (peft's modules in place of q/k/v/o), its B matrices non-zero."""
+    llm, _ = build_llm(None, 4, 32, 2, None, 128)
+    add_llm_lora(llm, 2)
+    for name, param in llm.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(param, std=0.5)
+    return LayerwiseActionModel(llm, state_dim=4, action_dim=3, layers=ActionLayersConfig(2, 2))
+
+
 @pytest.mark.parametrize("build", [partial(tiny_action_model, num_layers=4, horizon=4, count=2, stride=2),
-                                   partial(tiny_action_model, num_layers=5, horizon=4, count=4, stride=1), _gqa_action_model],
-                         ids=["layers-2-4", "layers-2-3-4-5", "grouped-kv-heads"])
+                                   partial(tiny_action_model, num_layers=5, horizon=4, count=4, stride=1), _gqa_action_model,
+                                   _lora_action_model],
+                         ids=["layers-2-4", "layers-2-3-4-5", "grouped-kv-heads", "lora"])
 def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once(build):
     torch.manual_seed(0)
     model = build().eval()
@@ -178,6 +189,8 @@ def test_prefix_cache_steps_match_full_passes_layer_by_layer():
     cache = PrefixCache(model.llm, model.layers, prefix_length=20, suffix_length=5)
     with pytest.raises(RuntimeError, match="before prefill"):
         cache.step(suffixes[0])
+    with pytest.raises(ValueError, match="prefill takes P \\+ S = 25 tokens, got 24"):
+        cache.prefill(torch.cat([prefix, suffixes[0, :, 1:]], dim=1))
     with torch.no_grad():
         for step, suffix in enumerate(suffixes):
             rows = cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix)

@@ -22,7 +22,6 @@ from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
-from einops import rearrange
 from torch import nn
 from transformers import LlamaModel
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer, LlamaRMSNorm
@@ -62,13 +61,13 @@ class _Layer(NamedTuple):
     mlp: nn.Module
     head_dim: int
     scaling: float
-    grouped: bool  # fewer key/value heads than query heads
+    gqa: dict  # fewer key/value heads than query heads: SDPA's enable_gqa (torch >= 2.5); else nothing
 
     @classmethod
     def of(cls, layer: LlamaDecoderLayer) -> _Layer:
         attn = layer.self_attn
         return cls(layer.input_layernorm, attn.q_proj, attn.k_proj, attn.v_proj, attn.o_proj, layer.post_attention_layernorm,
-                   layer.mlp, attn.head_dim, attn.scaling, attn.num_key_value_groups > 1)
+                   layer.mlp, attn.head_dim, attn.scaling, {"enable_gqa": True} if attn.num_key_value_groups > 1 else {})
 
 
 class PrefixCache:
@@ -114,12 +113,12 @@ class PrefixCache:
             self.keys[index].narrow(2, start, rows).copy_(key)
             self.values[index].narrow(2, start, rows).copy_(value)
         if queries < rows:  # the top layer's prefix rows: keys and values only
-            hidden, normed = (rearrange(t, "(b t) d -> b t d", b=batch)[:, -queries:].flatten(0, 1) for t in (hidden, normed))
+            hidden, normed = (t.view(batch, rows, -1)[:, -queries:].reshape(batch * queries, -1) for t in (hidden, normed))
             cos, sin = self.suffix_cos, self.suffix_sin
         query = rotate(layer.q_proj(normed).view(batch, queries, -1, layer.head_dim).transpose(1, 2), cos, sin)  # B H Q d
         causal = queries == rows == self.keys[index].shape[2]  # the whole sequence: SDPA's own causal mask
         out = F.scaled_dot_product_attention(query, self.keys[index], self.values[index], attn_mask=None if causal else self.suffix_mask,
-                                             is_causal=causal, scale=layer.scaling, enable_gqa=layer.grouped)  # B H Q d
+                                             is_causal=causal, scale=layer.scaling, **layer.gqa)  # B H Q d
         hidden = hidden + layer.o_proj(out.transpose(1, 2).reshape(batch * queries, -1))
         return hidden + layer.mlp(rms_norm(layer.post_norm, hidden))
 

@@ -95,7 +95,8 @@ class DDIMSteps:
     def __init__(self, scheduler: DDIMScheduler) -> None:
         config = scheduler.config
         if config.prediction_type != "epsilon" or config.thresholding or not config.clip_sample:
-            raise ValueError("DDIMSteps covers epsilon prediction with clip_sample (no thresholding) only")
+            raise ValueError(f"DDIMSteps covers prediction_type='epsilon' with clip_sample=True and thresholding=False, got "
+                             f"{config.prediction_type!r}, {config.clip_sample}, {config.thresholding}")
         gap = config.num_train_timesteps // scheduler.num_inference_steps
         self.timesteps, self.clip, self.factors = scheduler.timesteps, config.clip_sample_range, []
         for t in scheduler.timesteps.tolist():

@@ -67,8 +67,11 @@ def test_format1_checkpoints_load_act_as_they_did_and_resume(format1, name, cls,
     policy = load_policy(path)
     assert isinstance(policy, cls) and policy.trained_tasks == reference["trained_tasks"] == ["reach"]
     policy.reset()
+    # The MLP's actions to the bit; the VLA's to float rounding: its cached DDIM steps now run through
+    # PrefixCache, whose sums are ordered unlike transformers' DynamicCache pass (~3e-8 apart here).
+    tolerance = dict(rtol=0, atol=0) if cls is MLPPolicy else dict(rtol=1e-5, atol=1e-6)
     with torch.no_grad():
-        torch.testing.assert_close(policy.predict_action_chunk(reference["batch"]), reference["actions"], rtol=0, atol=0)
+        torch.testing.assert_close(policy.predict_action_chunk(reference["batch"]), reference["actions"], **tolerance)
     assert policy.env_kwargs()["num_points"] == 64
     # Resuming: the LightningModule remaps the old keys (on_load_checkpoint); at the checkpoint's own step
     # the fit stops at once, with the file's weights, normalisers included.

@@ -3,7 +3,8 @@ action steps (METHOD.md, "Layer-wise temporal action model").
 
 Sequence (one forward pass): [instruction tokens | point tokens (| image tokens) | state] = the prefix,
 then [diffusion timestep | H noisy action tokens] = the suffix. Attention is causal, so the prefix never
-sees the suffix: at inference its key/value cache is computed once and reused by every denoising step.
+sees the suffix: at inference its keys and values are computed once and reused by every denoising step
+(``prefix_cache.PrefixCache``).
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from dataclasses import dataclass
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
-from transformers import DynamicCache, LlamaModel
+from transformers import LlamaModel
 
 from lift3dvla.models.heads import masked_mse
+from lift3dvla.models.prefix_cache import PrefixCache
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,32 @@ class TimestepEmbedding(nn.Module):
         return self.mlp(nn.functional.pad(features, (0, self.dim - 2 * half)))
 
 
+class DDIMSteps:
+    """``DDIMScheduler.step`` over the timesteps its ``set_timesteps`` chose (epsilon prediction, x_0
+    clipped, eta = 0: the sampler built here), with the factors sqrt(a_t), sqrt(1 - a_t), sqrt(a_prev),
+    sqrt(1 - a_prev) (a = alphas_cumprod) computed once, by diffusers' own float32 arithmetic, instead of
+    in ~20 small tensor ops at every step (~0.1 ms a step on the CPU preset, a few percent of a cached
+    chunk). The results are bitwise diffusers' (``tests/test_vla.py``)."""
+
+    def __init__(self, scheduler: DDIMScheduler) -> None:
+        config = scheduler.config
+        if config.prediction_type != "epsilon" or config.thresholding or not config.clip_sample:
+            raise ValueError(f"DDIMSteps covers prediction_type='epsilon' with clip_sample=True and thresholding=False, got "
+                             f"{config.prediction_type!r}, {config.clip_sample}, {config.thresholding}")
+        gap = config.num_train_timesteps // scheduler.num_inference_steps
+        self.timesteps, self.clip, self.factors = scheduler.timesteps, config.clip_sample_range, []
+        for t in scheduler.timesteps.tolist():
+            alpha = scheduler.alphas_cumprod[t]
+            alpha_prev = scheduler.alphas_cumprod[t - gap] if t - gap >= 0 else scheduler.final_alpha_cumprod
+            self.factors.append(tuple(f.item() for f in (alpha**0.5, (1 - alpha) ** 0.5, alpha_prev**0.5, (1 - alpha_prev) ** 0.5)))
+
+    def __call__(self, step: int, noise: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """x_t (B, H, A) and the predicted noise -> x_prev of step ``step`` (0: the first timestep)."""
+        alpha, beta, alpha_prev, beta_prev = self.factors[step]
+        original = ((x - beta * noise) / alpha).clamp(-self.clip, self.clip)
+        return alpha_prev * original + beta_prev * noise
+
+
 class LayerwiseActionModel(nn.Module):
     """Prefix embeddings + noisy actions -> predicted noise, each step group read from its own LLM layer.
 
@@ -129,6 +157,8 @@ class LayerwiseActionModel(nn.Module):
                         prediction_type="epsilon", clip_sample=True, clip_sample_range=1.0)
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule, timestep_spacing="trailing", set_alpha_to_one=True)
+        self.sample_scheduler.set_timesteps(inference_steps)
+        self.ddim = DDIMSteps(self.sample_scheduler)
 
     @property
     def width(self) -> int:
@@ -138,24 +168,23 @@ class LayerwiseActionModel(nn.Module):
         """(B, S) normalised state -> (B, 1, D)."""
         return self.state_proj(state)[:, None]
 
-    def suffix(self, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        """(B, H, A), (B,) -> (B, 1 + H, D): the timestep token, then one token per noisy action step."""
+    def suffix(self, noisy_actions: torch.Tensor, timestep_tokens: torch.Tensor) -> torch.Tensor:
+        """(B, H, A), (B, D) from ``timestep_embed`` -> (B, 1 + H, D): the timestep token, then one token
+        per noisy action step."""
         actions = self.action_proj(noisy_actions) + self.action_step_embed
-        return torch.cat([self.timestep_embed(timesteps)[:, None], actions], dim=1)
+        return torch.cat([timestep_tokens[:, None], actions], dim=1)
 
-    def heads_from_hidden(self, hidden_states: tuple[torch.Tensor, ...], offset: int) -> torch.Tensor:
-        """Noise (B, H, A) from the LLM's hidden states (L + 1 of them, index l = layer l's output); the
-        action tokens start at ``offset`` in each."""
-        parts = []
-        for layer, group, head in zip(self.layers, self.groups, self.heads):
-            parts.append(head(hidden_states[layer][:, offset + group.start : offset + group.stop]))
+    def action_heads(self, hidden: list[torch.Tensor]) -> torch.Tensor:
+        """Noise (B, H, A) from the suffix rows (B, 1 + H, D) after each action layer (``self.layers``
+        order): head i reads its step group's action tokens from layer i."""
+        parts = [head(rows[:, 1 + group.start : 1 + group.stop]) for rows, group, head in zip(hidden, self.groups, self.heads)]
         return torch.cat(parts, dim=1)
 
     def forward(self, prefix: torch.Tensor, noisy_actions: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
         """Predicted noise (B, H, A), one pass over prefix + suffix."""
-        sequence = torch.cat([prefix, self.suffix(noisy_actions, timesteps)], dim=1)
+        sequence = torch.cat([prefix, self.suffix(noisy_actions, self.timestep_embed(timesteps))], dim=1)
         out = self.llm(inputs_embeds=sequence, output_hidden_states=True, use_cache=False)
-        return self.heads_from_hidden(out.hidden_states, prefix.shape[1] + 1)
+        return self.action_heads([out.hidden_states[layer][:, prefix.shape[1] :] for layer in self.layers])
 
     def loss(self, prefix: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """DDPM noise-prediction MSE averaged over the H steps (and the valid ones of ``mask`` (B, H))."""
@@ -168,24 +197,23 @@ class LayerwiseActionModel(nn.Module):
     def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool | None = None) -> torch.Tensor:
         """Actions (B, H, A) by DDIM from Gaussian noise.
 
-        With ``use_cache`` (None: the diffusion config's) the first step runs the whole sequence once and keeps the prefix's key/value
-        cache; every later step runs only the 1 + H suffix tokens against it (the prefix is causal, so
-        its keys and values do not depend on the suffix)."""
+        With ``use_cache`` (None: the diffusion config's) the first step runs the whole sequence once and
+        keeps every layer's prefix keys and values (``PrefixCache``); every later step runs only the 1 + H
+        suffix tokens against them (the prefix is causal, so its keys and values do not depend on the
+        suffix). Without, every step is a full ``forward``: the reference the cache must match."""
         use_cache = self.use_cache if use_cache is None else use_cache
-        scheduler = self.sample_scheduler
-        scheduler.set_timesteps(self.inference_steps, device=prefix.device)
+        timesteps = self.ddim.timesteps.to(prefix.device)
         shape = (len(prefix), self.horizon, self.action_dim)
         x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
         x = x.to(device=prefix.device, dtype=prefix.dtype)
-        cache = DynamicCache(config=self.llm.config) if use_cache else None
-        for step, t in enumerate(scheduler.timesteps):
-            timesteps = t.expand(len(prefix)).to(prefix.device)
-            if cache is None or step == 0:
-                sequence, offset = torch.cat([prefix, self.suffix(x, timesteps)], dim=1), prefix.shape[1] + 1
+        cache = PrefixCache(self.llm, self.layers, prefix.shape[1], 1 + self.horizon) if use_cache else None
+        if cache is not None:
+            tokens = self.timestep_embed(timesteps)  # steps D: the chunk's timestep tokens at once
+        for step, t in enumerate(timesteps):
+            if cache is None:
+                noise = self(prefix, x, t.expand(len(prefix)))
             else:
-                sequence, offset = self.suffix(x, timesteps), 1
-            out = self.llm(inputs_embeds=sequence, cache=cache, use_cache=cache is not None, output_hidden_states=True)
-            if cache is not None:
-                cache.crop(prefix.shape[1] - cache.get_seq_length())  # back to the prefix alone
-            x = scheduler.step(self.heads_from_hidden(out.hidden_states, offset), t, x).prev_sample
+                suffix = self.suffix(x, tokens[step].expand(len(prefix), -1))
+                noise = self.action_heads(cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix))
+            x = self.ddim(step, noise, x)
         return x

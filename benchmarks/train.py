@@ -4,11 +4,11 @@ in bf16-mixed.
     python benchmarks/train.py --stage gcmae|vla [--data DIR --tasks reach] [--steps 30] [--batch 32] [--threads 1]
     python benchmarks/train.py --stage gcmae --backbone vit_small_patch16_224 --depth 12   # a larger CPU encoder
 
-``samples_per_s``: Lightning's fit loop (DataLoader over the zarr store, tokenising, logging to
-TensorBoard) timed after warm-up. ``bare_samples_per_s``: the same model's optimiser step
-(forward, backward, AdamW) on in-memory batches, in the same run (GC-MAE: pre-grouped clouds; VLA:
-dataset items, the frozen encoder's forward included). ``ratio`` is the share of the step the model
-itself takes. Without ``--data`` a small store is collected first (two tasks for ``vla``).
+``samples_per_s``: Lightning's fit loop (DataLoader over the zarr store, grouping in its workers,
+logging to TensorBoard), the median batch after warm-up. ``bare_samples_per_s``: the same model's
+optimiser step (forward, backward, AdamW) on in-memory batches (GC-MAE: pre-grouped clouds; VLA:
+dataset items, the frozen encoder's forward included), one run right after each fit batch, so the two
+alternate (``StepTimer``). ``ratio`` is the share of the fit loop's time the model step itself takes. Without ``--data`` a small store is collected first (two tasks for ``vla``).
 
 The same in bf16-mixed as ``lift3dvla.training.precision.Bf16WhereSupported`` runs it (CPU autocast,
 attention in fp32): ``bf16_bare_step_ms`` beside ``bare_step_ms`` (medians), measured in alternation
@@ -50,22 +50,6 @@ CONTEXTS = {
 }
 
 
-class StepTimer(Callback):
-    """Wall time of training batches after ``warmup`` of them (data loading included)."""
-
-    def __init__(self, warmup: int) -> None:
-        self.warmup, self.start, self.samples = warmup, None, 0
-
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        if trainer.global_step == self.warmup:
-            self.start = time.perf_counter()
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        if self.start is not None:
-            self.samples += len(batch["camera_to_world"])
-            self.end = time.perf_counter()
-
-
 def collect_store(out: str, tasks: str) -> None:
     cmd = [sys.executable, "-m", "lift3dvla.cli", "collect", "--tasks", tasks, "--episodes", "4", "--out", out, "--no-rgb", "--no-progress"]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
@@ -88,15 +72,18 @@ def build_datamodule(stage: str, data: str, tasks: str, batch: int, workers: int
     return ActionChunkDataModule(data, tasks, batch_size=batch, num_workers=workers, val_episodes=0.25, horizon=4, balance_tasks=True)
 
 
-def fit_samples_per_s(stage: str, datamodule, steps: int, warmup: int, logdir: str, bf16: bool) -> float:
-    timer = StepTimer(warmup)
+def fit_and_bare_samples_per_s(stage: str, datamodule, steps: int, warmup: int, logdir: str, bf16: bool) -> tuple[float, float]:
+    """Samples/s of Lightning's fit loop and of the bare step in the same precision, in alternation."""
+    torch.manual_seed(0)
+    timer = StepTimer(warmup, BareStep(stage, datamodule, "bf16" if bf16 else "fp32"))
     trainer = Trainer(
-        accelerator="cpu", devices=1, max_steps=warmup + steps, logger=TensorBoardLogger(logdir, name="bench"),
+        accelerator="cpu", devices=1, max_steps=warmup + steps + 1, logger=TensorBoardLogger(logdir, name="bench"),
         log_every_n_steps=10, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
         limit_val_batches=0, callbacks=[timer], plugins=[Bf16WhereSupported(force=True)] if bf16 else None,
     )
     trainer.fit(build_module(stage, datamodule), datamodule=datamodule)
-    return timer.samples / (timer.end - timer.start)
+    size = timer.batch_size
+    return size / statistics.median(timer.fit_ms) * 1000, size / statistics.median(timer.bare_ms) * 1000
 
 
 class BareStep:
@@ -132,6 +119,32 @@ class BareStep:
         loss.backward()
         self.optimizer.step()
         return size
+
+
+class StepTimer(Callback):
+    """Wall time of each training batch after ``warmup`` of them, from one batch's start to the next's
+    (data loading included). With ``bare``, one bare step (``BareStep``) runs right after each batch,
+    timed apart and left out of the batch's time: fit and bare steps alternate, so that a machine busy
+    with other work slows both alike (measured one after the other, their ratio swung by 20% here)."""
+
+    def __init__(self, warmup: int, bare: BareStep | None = None) -> None:
+        self.warmup, self.bare = warmup, bare
+        self.fit_ms: list[float] = []
+        self.bare_ms: list[float] = []
+        self.batch_size, self._last, self._bare_s = 0, None, 0.0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        now = time.perf_counter()
+        if self._last is not None and trainer.global_step > self.warmup:
+            self.fit_ms.append((now - self._last - self._bare_s) * 1000)
+        self._last, self._bare_s, self.batch_size = now, 0.0, len(batch["camera_to_world"])
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if self.bare is not None and trainer.global_step > self.warmup:
+            start = time.perf_counter()
+            self.bare()
+            self._bare_s = time.perf_counter() - start
+            self.bare_ms.append(self._bare_s * 1000)
 
 
 def bare_step_ms(stage: str, datamodule, steps: int, warmup: int) -> tuple[dict[str, float], int]:
@@ -177,9 +190,8 @@ def main() -> None:
         dm = build_datamodule(args.stage, data, tasks, args.batch, args.workers)
         dm.setup("fit")
         step_ms, size = bare_step_ms(args.stage, dm, args.steps, args.warmup)
-        fit = fit_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=False)
-        bf16_fit = fit_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
-    bare, bf16_bare = size / step_ms["fp32"] * 1000, size / step_ms["bf16"] * 1000
+        fit, bare = fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=False)
+        bf16_fit, bf16_bare = fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
     report({
         "stage": args.stage, "batch": args.batch, "steps": args.steps, "threads": torch.get_num_threads(), **ENCODER,
         "samples_per_s": fit, "bare_samples_per_s": bare, "ratio": fit / bare,

@@ -20,6 +20,7 @@ from lift3dvla.data.store import store_path
 from lift3dvla.envs import MetaWorldPointCloudEnv, make_vector_env
 from lift3dvla.envs.scripted import scripted_policy
 from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
+from lift3dvla.evaluation.intervals import wilson_interval
 from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
 from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
 from lift3dvla.policies import MLPPolicy
@@ -171,6 +172,9 @@ def test_eval_cli_writes_the_documented_json(trained, tmp_path, capsys):
     assert row["success_rate"] == pytest.approx(np.mean(by_seed)) and row["std"] == pytest.approx(np.std(by_seed))
     assert report["overall"]["success_rate"] == pytest.approx(row["success_rate"])
     assert list((tmp_path / "videos").glob(f"{TASK}-*.gif"))
+    successes = sum(e["success"] for e in episodes)  # the printed line counts the rollouts, with their interval
+    low, high = wilson_interval(successes, 4)
+    assert f"{successes}/4 rollouts succeeded: {successes / 4:.0%} [{low:.0%}, {high:.0%}] (Wilson 95%)" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

@@ -94,8 +94,11 @@ def main(argv: list[str]) -> int:
     tmp.write_text(json.dumps(report, indent=2))
     tmp.replace(out)
     for task, row in summary["per_task"].items():
-        print(f"  {task:<28} success {row['success_rate']:.3f} +- {row['std']:.3f} over {len(args.seeds)} seed(s)")
-    print(f"overall success {summary['overall']['success_rate']:.3f}; wrote {out}")
+        low, high = row["wilson_95"]
+        print(f"  {task:<28} {row['successes']}/{row['episodes']} rollouts succeeded: {row['successes'] / row['episodes']:.0%} "
+              f"[{low:.0%}, {high:.0%}] (Wilson 95%); per seed {row['success_rate']:.3f} +- {row['std']:.3f} over {len(args.seeds)} seed(s)")
+    overall = summary["overall"]
+    print(f"overall success {overall['success_rate']:.3f} (the mean over {overall['tasks']} task(s) of {overall['episodes']} rollouts); wrote {out}")
     return 0
 
 

@@ -15,7 +15,7 @@ class GCMAE(LightningModule):
     """GC-MAE pretraining. Batches are dicts with ``point_cloud`` and ``next_point_cloud`` (B, N, 3) world frame
     and ``camera_to_world`` (B, 4, 4) (``lift3dvla.data.GeometryDataModule``), and ``frames``, their
     ``GroupedFrames``, where the data module's workers group them (``setup`` hands it the model's
-    ``frame_grouping``: FPS and kNN then run beside the training step, not in it).
+    ``frame_grouping`` when training on CPU: FPS and kNN then run beside the training step, not in it).
 
     Args:
         encoder: the lifted encoder; its ``trainable`` declares what learns (LoRA + tokenizer for a
@@ -72,7 +72,9 @@ class GCMAE(LightningModule):
                 f"data num_points={num_points} is smaller than the tokenizer's num_groups={tokenizer.num_groups} "
                 f"or group_size={tokenizer.group_size}; use num_points >= {max(tokenizer.num_groups, tokenizer.group_size)}"
             )
-        if hasattr(datamodule, "grouping"):  # FPS and kNN in the DataLoader workers, off the training step
+        # On CPUs FPS and kNN run in the DataLoader workers, off the training step; on an accelerator the
+        # step's batched torch loop beats CPU workers, so the batches stay clouds.
+        if hasattr(datamodule, "grouping") and self.trainer.strategy.root_device.type == "cpu":
             datamodule.grouping = self.model.frame_grouping(for_workers=True)
 
     def on_train_start(self) -> None:

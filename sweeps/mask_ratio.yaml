@@ -4,7 +4,7 @@
 #                 the encoder's mean token gives the first object's position on held-out episodes; the
 #                 FeatureProbe callback of the GC-MAE presets): one GC-MAE fit a trial (~25 min on 2 cores);
 #   confirmation: pretraining, the single-task policy and 50 rollouts per point and seed, on the screening's
-#                 best point, the paper's best (0.6) and the grid's ends (0.2, 0.9): about an hour a trial.
+#                 best point, the paper's best (0.6) and the grid's ends (0.2, 0.9): ~45 min a trial.
 #   lift3dvla sweep sweeps/mask_ratio.yaml --level screening      [--preset paper] [--dry-run]   # study mask_ratio-cpu-screen
 #   lift3dvla sweep sweeps/mask_ratio.yaml --level confirmation   [--preset paper] [--dry-run]   # study mask_ratio-cpu-confirm
 description: GC-MAE mask ratio 0.2 ... 0.9 (paper best at 0.6, figure only)

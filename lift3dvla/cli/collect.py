@@ -103,7 +103,6 @@ def main(argv: list[str]) -> int:
     import torch
 
     from lift3dvla.data.collect import CollectConfig, ConfigError, collect
-    from lift3dvla.data.store import StoreError
 
     # The per-frame tensors are small: extra intra-op threads only contend with the renderer's.
     torch.set_num_threads(1)
@@ -114,11 +113,8 @@ def main(argv: list[str]) -> int:
     except ConfigError as error:
         parser.error(f"--{error.field.replace('_', '-')} {error.message}")  # exits with status 2
     bars = _Bars(list(config.tasks), config.episodes, enabled=not args.no_progress)
-    try:
+    try:  # a refused store or setting: one line from lift3dvla.cli.main's handler
         reports = collect(config, progress=bars, repair=args.repair)
-    except (StoreError, FileExistsError, ValueError) as error:
-        print(f"lift3dvla collect: error: {error}", file=sys.stderr)
-        return 2
     finally:
         bars.close()
     print(f"\ncollected into {config.out}:")

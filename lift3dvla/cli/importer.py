@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from dataclasses import fields
 
 from lift3dvla.parsing import OneLineArgumentParser
@@ -107,7 +106,6 @@ def main(argv: list[str]) -> int:
 
     from lift3dvla.data.collect import ConfigError
     from lift3dvla.data.importer import ImportConfig, import_episodes
-    from lift3dvla.data.store import StoreError
 
     torch.set_num_threads(1)  # per-frame work is small; see collect
     try:
@@ -115,16 +113,12 @@ def main(argv: list[str]) -> int:
     except ConfigError as error:
         parser.error(f"--{error.field.replace('_', '-')} {error.message}")
     bar = _Bar(enabled=not args.no_progress)
-    try:
+    try:  # a refused file, store or setting: one line from lift3dvla.cli.main's handler
         report, plan = import_episodes(config, progress=bar, repair=args.repair)
     except ConfigError as error:
-        bar.close()
         parser.error(f"--{error.field.replace('_', '-')} {error.message}")
-    except (StoreError, FileExistsError, FileNotFoundError, ValueError) as error:
+    finally:
         bar.close()
-        print(f"lift3dvla import: error: {error}", file=sys.stderr)
-        return 2
-    bar.close()
     kind = f"RGB-D of cameras {', '.join(plan.camera_names)}" if plan.kind == "rgbd" else "ready-made clouds"
     print(f"\nimported {config.source} into {report.path}: {report.kept}/{report.requested} episodes ({kind}; "
           f"state {plan.state_dim}-D, action {plan.action_dim}-D), {report.frames} frames this run in {report.seconds:.0f} s")

@@ -21,7 +21,7 @@ def setting_errors() -> tuple[type[Exception], ...]:
     """The errors of our checks of settings, data and files: one line and exit code 2, not a traceback."""
     from lift3dvla.data.store import StoreError
 
-    return (ValueError, FileNotFoundError, StoreError)
+    return (ValueError, FileNotFoundError, FileExistsError, StoreError)
 
 
 def innermost_error(error: BaseException) -> BaseException:

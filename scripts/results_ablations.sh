@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# The ablations of issue #19 on their full grids with 3 seeds, CPU presets, resumable (each `lift3dvla
+# sweep` resumes its study; rerun this script after an interruption):
+#   1. screening of mask_ratio, decoder_depth and components: CPU-preset GC-MAE on the paper13 stores,
+#      scored by the feature probe (one GC-MAE fit a trial, ~25 min in bf16 on 2 cores; 45 trials);
+#   2. their confirmations: the screening's best point, the paper's and the grid's ends, each pretrained,
+#      fine-tuned on CONFIRM_TASK (default shelf-place: the table's hard task, neither 0% nor 100%) and
+#      scored by 50 rollouts on evaluation seed 1, per seed; the fine-tuning reads 20 demonstrations of
+#      CONFIRM_TASK collected with RGB into runs/data/confirm-rgb (the components' RGB baseline needs
+#      images; the paper13 stores have none), the same seeds as paper13's;
+#   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with the table's stage-1 encoder.
+# After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv (commit them as they grow).
+#
+#   bash scripts/results_ablations.sh                     # everything, in that order
+#   LEVELS=screening bash scripts/results_ablations.sh    # the screenings only
+#   DRY_RUN=1 bash scripts/results_ablations.sh           # check every study and print its trials
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-.venv/bin/python}
+DATA=${DATA_DIR:-runs/data/paper13}
+TASK=${CONFIRM_TASK:-shelf-place}
+VLA_TASKS=${VLA_TASKS:-button-press,drawer-open,reach,hand-insert}
+ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
+OUT=${RESULTS_OUT:-docs/results/ablations}
+LEVELS=${LEVELS:-screening,confirmation}
+SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run})
+REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage sqlite:///runs/sweeps/optuna.db)
+QUIET=(--set pretrain.trainer.enable_progress_bar=false)
+RGB_DATA=runs/data/confirm-rgb
+FINETUNE=(--set finetune.data.init_args.data_dir="$RGB_DATA" --set finetune.data.init_args.tasks="$TASK"
+          --set finetune.trainer.enable_progress_bar=false)
+log() { echo "== $(date +%H:%M:%S) $*"; }
+report() {  # report STUDY: its CSV, unless this is a dry run
+  [ -n "${DRY_RUN:-}" ] && return
+  mkdir -p "$OUT"
+  "${REPORT[@]}" "$1" --out "$OUT/$1.csv"
+}
+mkdir -p runs/sweeps
+
+if [[ ,$LEVELS, == *,confirmation,* ]]; then
+  log "collect 20 $TASK demonstrations with RGB into $RGB_DATA (done: nothing to do)"
+  "$PYTHON" -m lift3dvla.cli collect --tasks "$TASK" --episodes 20 --out "$RGB_DATA" --seed 0 --no-progress
+fi
+for level in ${LEVELS//,/ }; do
+  for ablation in mask_ratio decoder_depth components; do
+    log "$ablation: $level"
+    if [ "$level" = screening ]; then
+      "${SWEEP[@]}" "sweeps/$ablation.yaml" --level screening --set pretrain.data.init_args.data_dir="$DATA" "${QUIET[@]}"
+      report "$ablation-cpu-screen"
+    else
+      "${SWEEP[@]}" "sweeps/$ablation.yaml" --level confirmation --set pretrain.data.init_args.data_dir="$DATA" "${QUIET[@]}" "${FINETUNE[@]}"
+      report "$ablation-cpu-confirm"
+    fi
+  done
+done
+
+if [[ ,$LEVELS, == *,confirmation,* ]]; then
+  log "layers_stride"
+  [ -f "$ENCODER" ] || { echo "the stage-1 encoder $ENCODER is missing: run scripts/results_representation.sh first" >&2; exit 2; }
+  "${SWEEP[@]}" sweeps/layers_stride.yaml --set finetune.model.init_args.encoder_path="$ENCODER" \
+    --set finetune.data.init_args.data_dir="$DATA" --set finetune.data.init_args.tasks="$VLA_TASKS" \
+    --set finetune.trainer.enable_progress_bar=false
+  report layers_stride-cpu
+fi

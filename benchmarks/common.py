@@ -20,15 +20,18 @@ def median_ms(fn: Callable[[], object], repeats: int = 10, warmup: int = 2) -> f
     return statistics.median(times)
 
 
-def interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int = 10, warmup: int = 2) -> dict[str, float]:
+def interleaved_median_ms(
+    fns: dict[str, Callable[[], object]], repeats: int = 10, warmup: int = 2, alternate: bool = False
+) -> dict[str, float]:
     """``median_ms`` of each of ``fns``, timed round-robin (one call of each per round), so that a load
-    change on a shared machine hits every one alike and their ratios hold."""
+    change on a shared machine hits every one alike and their ratios hold; ``alternate``: every other
+    round in reverse order, so that none always runs first (after another's caches and allocations)."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
+    for round_ in range(repeats):
+        for name, fn in (reversed(fns.items()) if alternate and round_ % 2 else fns.items()):
             start = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - start) * 1000)

@@ -35,7 +35,7 @@ from lightning.pytorch import Callback, Trainer
 from lightning.pytorch.loggers import TensorBoardLogger
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import preset_model_args, report  # noqa: E402
+from common import interleaved_median_ms, preset_model_args, report  # noqa: E402
 
 from lift3dvla.data import ActionChunkDataModule, GeometryDataModule  # noqa: E402
 from lift3dvla.models import LiftedPointEncoder  # noqa: E402
@@ -149,18 +149,12 @@ class StepTimer(Callback):
 
 def bare_step_ms(stage: str, datamodule, steps: int, warmup: int) -> tuple[dict[str, float], int]:
     """Median step time (ms) per precision of ``CONTEXTS``, the models stepped in turn; the batch size."""
-    models = []
+    models = {}
     for precision in CONTEXTS:
         torch.manual_seed(0)
-        models.append(BareStep(stage, datamodule, precision))
-    times: dict[str, list[float]] = {precision: [] for precision in CONTEXTS}
-    for i in range(warmup + steps):
-        for step in models if i % 2 else models[::-1]:  # none always goes first
-            start = time.perf_counter()
-            size = step()
-            if i >= warmup:
-                times[step.precision].append((time.perf_counter() - start) * 1000)
-    return {precision: statistics.median(t) for precision, t in times.items()}, size
+        models[precision] = BareStep(stage, datamodule, precision)
+    times = interleaved_median_ms(models, repeats=steps, warmup=warmup, alternate=True)
+    return times, models["fp32"]()
 
 
 def main() -> None:

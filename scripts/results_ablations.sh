@@ -9,7 +9,9 @@
 #      CONFIRM_TASK collected with RGB into runs/data/confirm-rgb (the components' RGB baseline needs
 #      images; the paper13 stores have none), the same seeds as paper13's;
 #   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with the table's stage-1 encoder.
-# After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv (commit them as they grow).
+# After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv (commit them as they grow); at the end
+# notebooks/ablations.ipynb runs headless and writes its PNGs (each study beside the paper's numbers) to
+# $FIGURES_OUT (default docs/results/figures), which docs/results.md links.
 #
 #   bash scripts/results_ablations.sh                     # everything, in that order
 #   LEVELS=screening bash scripts/results_ablations.sh    # the screenings only
@@ -22,6 +24,7 @@ TASK=${CONFIRM_TASK:-shelf-place}
 VLA_TASKS=${VLA_TASKS:-button-press,drawer-open,reach,hand-insert}
 ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
 OUT=${RESULTS_OUT:-docs/results/ablations}
+FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
 SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run})
 REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage sqlite:///runs/sweeps/optuna.db)
@@ -62,3 +65,10 @@ if [[ ,$LEVELS, == *,confirmation,* ]]; then
     --set finetune.trainer.enable_progress_bar=false
   report layers_stride-cpu
 fi
+
+[ -n "${DRY_RUN:-}" ] && exit 0
+log "figures: notebooks/ablations.ipynb -> $FIGURES"
+LIFT3DVLA_FIGURES_DIR="$(realpath -m "$FIGURES")" MPLBACKEND=Agg "$PYTHON" -c '
+import nbformat, nbclient
+notebook = nbformat.read("notebooks/ablations.ipynb", as_version=4)
+nbclient.NotebookClient(notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": "notebooks"}}).execute()'

@@ -334,6 +334,26 @@ def test_cosine_schedule_decays_the_learning_rate_to_zero_over_the_fit(small_sto
         SingleTaskPolicy(lr_schedule="step", **DIMS)
 
 
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_encoder_lr_scale_moves_the_encoder_slower_than_the_head(small_store_dir, tmp_path, schedule):
+    """Adam's first step moves every weight by its group's lr (m / sqrt(v) = +-1): the encoder's by
+    lr * encoder_lr_scale, the head's by lr."""
+    torch.manual_seed(0)
+    module = SingleTaskPolicy(horizon=2, lr=1e-2, lr_schedule=schedule, encoder_lr_scale=0.1, **DIMS)
+    before = {name: p.detach().clone() for name, p in module.policy.named_parameters()}
+    Trainer(accelerator="cpu", max_steps=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
+            enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path).fit(
+        module, datamodule=datamodule(small_store_dir, batch_size=8))
+    steps = {name: (p.detach() - before[name]).abs() for name, p in module.policy.named_parameters()}
+    moved = {name: step[step > 0] for name, step in steps.items() if (step > 0).any()}
+    encoder = torch.cat([s for name, s in moved.items() if name.startswith("encoder.")])
+    head = torch.cat([s for name, s in moved.items() if not name.startswith("encoder.")])
+    assert encoder.numel() and head.numel()
+    assert encoder.median() == pytest.approx(1e-3, rel=0.01) and head.median() == pytest.approx(1e-2, rel=0.01)
+    with pytest.raises(ValueError, match="encoder_lr_scale must be > 0"):
+        SingleTaskPolicy(encoder_lr_scale=0.0, **DIMS)
+
+
 def test_rollout_callback_logs_to_tensorboard(small_store_dir, tmp_path):
     policy = SingleTaskPolicy(horizon=2, **DIMS)
     callback = RolloutEvaluation(every_n_epochs=1, episodes=1, max_steps=10, workers=0, run_at_fit_end=False)

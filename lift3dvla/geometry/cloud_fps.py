@@ -37,7 +37,7 @@ def farthest_point_indices(points: np.ndarray, num_samples: int, start_index: in
         raise ValueError(f"start_index must be in [0, {n}), got {start_index}")
     if not np.isfinite(points).all():
         raise ValueError("points hold NaN or inf")
-    return _grid_fps(np.ascontiguousarray(points, dtype=np.float32), num_samples, start_index)
+    return grid_fps(np.ascontiguousarray(points, dtype=np.float32), num_samples, start_index)
 
 
 @numba.njit(cache=True)
@@ -74,7 +74,9 @@ def _cell_max(dist: np.ndarray, begin: int, end: int) -> tuple[np.float32, int]:
 
 
 @numba.njit(cache=True)
-def _grid_fps(points: np.ndarray, num_samples: int, start_index: int) -> np.ndarray:
+def grid_fps(points: np.ndarray, num_samples: int, start_index: int) -> np.ndarray:
+    """``farthest_point_indices`` without its checks, for callers that made them: points (N, 3)
+    C-contiguous float32, finite; 1 <= num_samples <= N; 0 <= start_index < N."""
     n = points.shape[0]
     # Rows sorted by cell, stably: within a cell rows keep the points' order, so a cell's first maximum is
     # its lowest-index one.

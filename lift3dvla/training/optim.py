@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from lightning.pytorch import LightningModule
+from torch import nn
 
 
 @dataclass(frozen=True)
@@ -20,26 +22,43 @@ class AdamWConfig:
     betas: tuple[float, float] = (0.9, 0.95)
 
 
+def parameter_groups(
+    module: nn.Module, lr: float, weight_decay: float, lr_scales: Mapping[nn.Module, float] | None = None
+) -> list[dict]:
+    """The optimiser's parameter groups over ``module``'s trainable parameters: weight decay on matrices
+    only (no decay on norms, biases and embeddings, the 1-D tensors, as in MAE / timm), and each
+    submodule of ``lr_scales`` at ``lr`` times its scale (e.g. a pretrained encoder fine-tuned slower than
+    the head on top of it)."""
+    scale_of: dict[int, float] = {}
+    for submodule, scale in (lr_scales or {}).items():
+        if not scale > 0:
+            raise ValueError(f"a learning-rate scale must be > 0 (freeze the parameters instead), got {scale}")
+        scale_of.update((id(p), scale) for p in submodule.parameters())
+    params = [p for p in module.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("no trainable parameters: check the encoder's `trainable` setting")
+    groups: dict[tuple[float, bool], list[nn.Parameter]] = {}
+    for p in params:
+        groups.setdefault((scale_of.get(id(p), 1.0), p.ndim >= 2), []).append(p)
+    return [
+        {"params": ps, "lr": lr * scale, "weight_decay": weight_decay if decays else 0.0}
+        for (scale, decays), ps in groups.items()
+    ]
+
+
 def adamw_cosine(
     module: LightningModule,
     lr: float,
     weight_decay: float,
     betas: tuple[float, float],
     warmup_fraction: float,
+    lr_scales: Mapping[nn.Module, float] | None = None,
 ) -> dict:
-    """AdamW over the trainable parameters, cosine decay after a linear warm-up over the first
+    """AdamW over ``parameter_groups``, cosine decay after a linear warm-up over the first
     ``warmup_fraction`` of all optimisation steps (GC-MAE: 10%), stepped every batch."""
     if not 0 <= warmup_fraction < 1:
         raise ValueError(f"warmup_fraction must be in [0, 1), got {warmup_fraction}")
-    params = [p for p in module.parameters() if p.requires_grad]
-    if not params:
-        raise ValueError("no trainable parameters: check the encoder's `trainable` setting")
-    # No weight decay on norms, biases and embeddings (1-D tensors), as in MAE / timm.
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
-    optimizer = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=betas
-    )
+    optimizer = torch.optim.AdamW(parameter_groups(module, lr, weight_decay, lr_scales), lr=lr, betas=betas)
     total = max(1, int(module.trainer.estimated_stepping_batches))
     scheduler = get_cosine_schedule_with_warmup(optimizer, int(warmup_fraction * total), total)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

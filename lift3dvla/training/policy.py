@@ -14,7 +14,7 @@ from lift3dvla.models.encoder import Pooling, Trainable
 from lift3dvla.policies import MLPPolicy, Policy, policy_record
 from lift3dvla.policies.checkpoint import is_legacy, upgrade_checkpoint
 from lift3dvla.policies.mlp import Observation
-from lift3dvla.training.optim import adamw_cosine
+from lift3dvla.training.optim import adamw_cosine, parameter_groups
 
 LrSchedule = Literal["constant", "cosine"]
 
@@ -95,6 +95,9 @@ class SingleTaskPolicy(DemonstrationPolicy):
             the best of 20 rollout evaluations kept) or "cosine" (decayed to 0 over the fit, stepped every
             batch: the last epoch's weights stop moving, so a fit scored from its last checkpoint is not
             scored at a random point of its last-iterate noise; docs/results.md, "Stage-2 budget").
+        encoder_lr_scale: the encoder's learning rate as a fraction of ``lr`` (1: one rate for all). A
+            pretrained encoder fine-tuned at the head's rate can lose what pretraining put in it within
+            the first steps, while the head is still random (docs/results.md, "Stage-2 learning rates").
     """
 
     def __init__(
@@ -113,10 +116,13 @@ class SingleTaskPolicy(DemonstrationPolicy):
         num_layers: int = 3,
         lr: float = 1e-3,
         lr_schedule: LrSchedule = "constant",
+        encoder_lr_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if lr_schedule not in get_args(LrSchedule):
             raise ValueError(f"lr_schedule must be one of {', '.join(get_args(LrSchedule))}, got {lr_schedule!r}")
+        if not encoder_lr_scale > 0:
+            raise ValueError(f"encoder_lr_scale must be > 0 (to freeze the encoder: encoder_trainable), got {encoder_lr_scale}")
         # The policy is rebuilt from the record in each checkpoint (load_policy), not from these.
         self.save_hyperparameters(ignore=["encoder"])
         encoder = stage1_encoder(encoder_path, encoder, encoder_trainable, lora_rank)
@@ -124,9 +130,10 @@ class SingleTaskPolicy(DemonstrationPolicy):
             raise ValueError("observation='rgb' needs `encoder`: a LiftedPointEncoder with image_path=True")
         encoder = encoder if encoder is not None else PointNetEncoder()
         self.policy = MLPPolicy(encoder, state_dim, action_dim, observation, pooling, horizon, execute_steps, hidden_dim, num_layers)
-        self.lr, self.lr_schedule = lr, lr_schedule
+        self.lr, self.lr_schedule, self.encoder_lr_scale = lr, lr_schedule, encoder_lr_scale
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict:
+        scales = {self.policy.encoder: self.encoder_lr_scale}
         if self.lr_schedule == "cosine":  # AdamW without weight decay is Adam
-            return adamw_cosine(self, self.lr, weight_decay=0.0, betas=(0.9, 0.999), warmup_fraction=0.0)
-        return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.lr)
+            return adamw_cosine(self, self.lr, weight_decay=0.0, betas=(0.9, 0.999), warmup_fraction=0.0, lr_scales=scales)
+        return torch.optim.Adam(parameter_groups(self, self.lr, weight_decay=0.0, lr_scales=scales), lr=self.lr)

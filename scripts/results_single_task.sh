@@ -15,7 +15,7 @@
 # scratch-<set>[-g256]-<pooling> (a fresh encoder without LoRA; g256: 256 groups of 16 points); any row
 # may end in +cosine (lr decayed to 0), +constant, +ema (the weights' moving average, decay 0.99, is
 # checkpointed), +aug (training clouds moved by up to 3 cm, scaled by up to 5%, jittered by 2 mm: the
-# DataModule's augment_*), +elr<scale> (the encoder's learning rate times <scale>, e.g. +elr0.1: encoder_lr_scale).
+# DataModule's augment_*), +shuffle (each training cloud's points in a random order: augment_shuffle), +elr<scale> (the encoder's learning rate times <scale>, e.g. +elr0.1: encoder_lr_scale).
 # Every other setting is the preset's. RESULTS_SEEDS: training seeds (seed_everything;
 # the demonstrations and their split stay fixed). Runs: runs/policy-mlp-cpu/<prefix><row>-<task>[-s<seed>]
 # (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json, their validation curves
@@ -61,16 +61,17 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
         fresh "$trainable_set"
       fi
       args+=(--model.init_args.pooling "$pooling") ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max; each may end in +cosine, +constant, +ema, +aug, +elr<scale>)" >&2; exit 2 ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +elr<scale>)" >&2; exit 2 ;;
   esac
   for modifier in ${modifiers//+/ }; do
     case $modifier in
       cosine|constant) args+=(--model.init_args.lr_schedule "$modifier") ;;
       ema) args+=(--trainer.callbacks+=lightning.pytorch.callbacks.EMAWeightAveraging --trainer.callbacks.decay 0.99) ;;
       aug) args+=(--data.init_args.augment_shift 0.03 --data.init_args.augment_scale 0.05 --data.init_args.augment_jitter 0.002) ;;
+      shuffle) args+=(--data.init_args.augment_shuffle true) ;;
       elr[0-9]*) [[ ${modifier#elr} =~ ^[0-9]*\.?[0-9]+$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +elr takes a number (e.g. +elr0.1)" >&2; exit 2; }
                  args+=(--model.init_args.encoder_lr_scale "${modifier#elr}") ;;
-      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +elr<scale>)" >&2; exit 2 ;;
+      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +elr<scale>)" >&2; exit 2 ;;
     esac
   done
 }

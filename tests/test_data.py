@@ -248,7 +248,7 @@ def test_scene_augmentation_moves_cloud_state_and_action_together():
     torch.manual_seed(0)
     batch = {"point_cloud": torch.rand(4, 50, 3), "state": torch.rand(4, 4), "action": torch.rand(4, 2, 4) - 0.5, "task": torch.arange(4)}
     assert augment_scene(batch, 0.0, 0.0, 0.0) is batch
-    out = augment_scene(batch, 0.05, 0.1, 0.0, torch.Generator().manual_seed(1))
+    out = augment_scene(batch, 0.05, 0.1, 0.0, generator=torch.Generator().manual_seed(1))
     for i in range(4):  # brute force: recover each item's scale and offset from its cloud, check state and action
         p, q = batch["point_cloud"][i], out["point_cloud"][i]
         factor = (q - q.mean(0)).norm() / (p - p.mean(0)).norm()
@@ -260,9 +260,28 @@ def test_scene_augmentation_moves_cloud_state_and_action_together():
         torch.testing.assert_close(out["action"][i, :, :3], batch["action"][i, :, :3] * factor)
         torch.testing.assert_close(out["action"][i, :, 3:], batch["action"][i, :, 3:])
     assert not torch.allclose(out["point_cloud"], batch["point_cloud"]) and out["task"] is batch["task"]
-    jittered = augment_scene(batch, 0.0, 0.0, 0.01, torch.Generator().manual_seed(2))
+    jittered = augment_scene(batch, 0.0, 0.0, 0.01, generator=torch.Generator().manual_seed(2))
     assert 0.008 < (jittered["point_cloud"] - batch["point_cloud"]).std() < 0.012
     torch.testing.assert_close(jittered["state"], batch["state"])
+
+
+def test_shuffling_permutes_each_cloud_and_changes_the_lifted_groups_not_pointnet():
+    from lift3dvla.data.augment import augment_scene
+    from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
+
+    torch.manual_seed(0)
+    batch = {"point_cloud": torch.rand(3, 64, 3) * 0.4 - 0.2, "state": torch.rand(3, 4), "action": torch.rand(3, 1, 4)}
+    out = augment_scene(batch, 0.0, 0.0, 0.0, shuffle=True, generator=torch.Generator().manual_seed(3))
+    assert out["state"] is batch["state"] and out["action"] is batch["action"]
+    for p, q in zip(batch["point_cloud"], out["point_cloud"]):  # the same points, in another order
+        assert not torch.equal(p, q)
+        torch.testing.assert_close(p[torch.argsort(p[:, 0])], q[torch.argsort(q[:, 0])], rtol=0, atol=0)
+    eye = torch.eye(4).expand(3, 4, 4)
+    lifted = LiftedPointEncoder(depth=1, num_groups=8, group_size=8).eval()
+    pointnet = PointNetEncoder().eval()
+    with torch.no_grad():  # FPS starts at the first point: other centres, other tokens; a max-pool does not care
+        assert not torch.allclose(lifted(batch["point_cloud"], eye).pool("mean"), lifted(out["point_cloud"], eye).pool("mean"), atol=1e-4)
+        torch.testing.assert_close(pointnet(batch["point_cloud"], eye).pool("encoder"), pointnet(out["point_cloud"], eye).pool("encoder"))
 
 
 def test_augmentation_applies_to_training_batches_only_and_refuses_bad_values(small_store_dir):

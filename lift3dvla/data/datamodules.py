@@ -194,7 +194,9 @@ class ActionChunkDataModule(_DemoDataModule):
     ``instructions[i]`` is task i's instruction. ``balance_tasks`` draws training items so that every
     task is equally likely. ``augment_shift`` (metres), ``augment_scale`` (relative) and
     ``augment_jitter`` (metres) move the scene of each training batch (``lift3dvla.data.augment``; 0:
-    off, the default); validation sees the demonstrations as recorded.
+    off, the default), ``augment_shuffle`` puts each training cloud's points in a random order (the
+    lifted encoder's FPS then picks other groups each epoch); validation sees the demonstrations as
+    recorded.
     """
 
     def __init__(
@@ -214,11 +216,12 @@ class ActionChunkDataModule(_DemoDataModule):
         augment_shift: float = 0.0,
         augment_scale: float = 0.0,
         augment_jitter: float = 0.0,
+        augment_shuffle: bool = False,
     ) -> None:
         super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points, action_dim)
         check_augmentation(augment_shift, augment_scale, augment_jitter)
         self.horizon, self.rgb, self.balance_tasks = horizon, rgb, balance_tasks
-        self.augmentation = {"shift": augment_shift, "scale": augment_scale, "jitter": augment_jitter}
+        self.augmentation = {"shift": augment_shift, "scale": augment_scale, "jitter": augment_jitter, "shuffle": augment_shuffle}
         self.instructions: list[str] = []
         self._sizes: tuple[int, int] | None = None
 

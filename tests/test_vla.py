@@ -3,6 +3,7 @@ loading, and multi-task training with rollouts on real MetaWorld stores."""
 
 from __future__ import annotations
 
+import copy
 import json
 import sys
 from functools import partial
@@ -10,18 +11,21 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F
 import yaml
 from lightning.pytorch import Trainer
 from lightning.pytorch.loggers import TensorBoardLogger
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torch.overrides import TorchFunctionMode
+from transformers.models.llama.modeling_llama import LlamaRMSNorm
 
 from lift3dvla.callbacks import RolloutEvaluation
 from lift3dvla.data import ActionChunkDataModule
 from lift3dvla.data.collect import CollectConfig, collect
 from lift3dvla.evaluation import load_policy
-from lift3dvla.models import LiftedPointEncoder
+from lift3dvla.models import LiftedPointEncoder, prefix_cache
 from lift3dvla.models.language import LLMConfig, add_llm_lora, build_llm
-from lift3dvla.models.prefix_cache import PrefixCache
+from lift3dvla.models.prefix_cache import DecoderLayers, PrefixCache
 from lift3dvla.models.vla import ActionLayersConfig, DiffusionConfig, LayerwiseActionModel, action_layers, step_groups
 from lift3dvla.policies import VLAPolicy
 from lift3dvla.training import LayerwiseVLA
@@ -158,6 +162,20 @@ def _lora_action_model() -> LayerwiseActionModel:
     return LayerwiseActionModel(llm, state_dim=4, action_dim=3, layers=ActionLayersConfig(2, 2))
 
 
+class AttentionQueries(TorchFunctionMode):
+    """The query rows of every ``scaled_dot_product_attention`` call: transformers' (its sdpa attention)
+    and the prefix cache's alike, whether their projections run as modules or as fused matrices."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows: list[int] = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func is F.scaled_dot_product_attention:
+            self.rows.append(args[0].shape[-2])
+        return func(*args, **(kwargs or {}))
+
+
 @pytest.mark.parametrize("build", [partial(tiny_action_model, num_layers=4, horizon=4, count=2, stride=2),
                                    partial(tiny_action_model, num_layers=5, horizon=4, count=4, stride=1), _gqa_action_model,
                                    _lora_action_model],
@@ -166,19 +184,105 @@ def test_cached_and_uncached_sampling_agree_and_the_prefix_runs_once(build):
     torch.manual_seed(0)
     model = build().eval()
     prefix = torch.randn(3, 20, 32)
-    lengths: list[int] = []
-
-    def tokens(module, inputs, output) -> None:  # (B, T, D) or, in the cache, (B T, D)
-        lengths.append(inputs[0].numel() // (len(prefix) * inputs[0].shape[-1]))
-
-    hook = model.llm.layers[0].self_attn.k_proj.register_forward_hook(tokens)
-    cached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=True)
-    cached_lengths, lengths[:] = list(lengths), []
-    uncached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=False)
-    hook.remove()
+    with AttentionQueries() as cached_queries:
+        cached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=True)
+    with AttentionQueries() as uncached_queries:
+        uncached = model.sample(prefix, torch.Generator().manual_seed(1), use_cache=False)
     torch.testing.assert_close(cached, uncached, atol=1e-5, rtol=1e-5)
-    assert cached_lengths == [25, 5, 5, 5] and lengths == [25] * 4  # the prefix ran once
+    # The prefix ran once, through the layers below the top action layer; the top one and every later
+    # step attended from the 5 suffix rows alone.
+    depth, layers = max(model.layers), model.llm.config.num_hidden_layers
+    assert cached_queries.rows == [25] * (depth - 1) + [5] + [5] * depth * 3 and uncached_queries.rows == [25] * layers * 4
     assert cached.abs().max() <= 1.0  # samples stay in the normaliser's range
+
+
+def _varied_norms(model: LayerwiseActionModel) -> LayerwiseActionModel:
+    """RMSNorm weights away from their initial ones, so that folding them into the fused matrices shows."""
+    for module in model.llm.modules():
+        if isinstance(module, LlamaRMSNorm):
+            torch.nn.init.normal_(module.weight, 1.0, 0.3)
+    return model
+
+
+def _cache_rows(model: LayerwiseActionModel, decoder: DecoderLayers, prefix: torch.Tensor, suffixes: torch.Tensor) -> list:
+    cache = PrefixCache(model.llm, model.layers, prefix.shape[1], suffixes.shape[2], decoder)
+    return [cache.prefill(torch.cat([prefix, suffixes[0]], dim=1))] + [cache.step(suffix) for suffix in suffixes[1:]]
+
+
+class _WrappedLinear(torch.nn.Linear):
+    """An ``nn.Linear`` subclass, as an adapter library's would be: its forward is not known to be plain."""
+
+
+@pytest.mark.parametrize("fallback", ["every-layer", "one-projection"])
+def test_fused_layers_match_their_modules(fallback, monkeypatch):
+    """The fused matrices (norm weights folded in, one product for q/k/v and one for gate/up, transposed)
+    against the layers' own modules, to float32 rounding; and the fallback runs the modules."""
+    torch.manual_seed(0)
+    model = _varied_norms(tiny_action_model(num_layers=4, horizon=4, count=2, stride=2)).eval()
+    prefix, suffixes = torch.randn(2, 20, 32), torch.randn(3, 2, 5, 32)
+    calls: list[int] = []
+    for layer in model.llm.layers:
+        layer.self_attn.k_proj.register_forward_hook(lambda module, inputs, output: calls.append(1))
+    fused = _cache_rows(model, DecoderLayers(), prefix, suffixes)
+    assert not calls  # the fused path calls no projection module
+    if fallback == "every-layer":
+        monkeypatch.setattr(prefix_cache, "FUSE_MAX_PARAMETERS", 0)
+    else:
+        attention = model.llm.layers[1].self_attn
+        wrapped = _WrappedLinear(attention.k_proj.in_features, attention.k_proj.out_features, bias=False)
+        wrapped.load_state_dict(attention.k_proj.state_dict())
+        wrapped.register_forward_hook(lambda module, inputs, output: calls.append(1))
+        attention.k_proj = wrapped
+    modules = _cache_rows(model, DecoderLayers(), prefix, suffixes)
+    assert len(calls) == (4 * 3 if fallback == "every-layer" else 3)  # the fallback's k_proj ran at every step
+    for fused_rows, module_rows in zip(fused, modules):
+        for got, expected in zip(fused_rows, module_rows):
+            torch.testing.assert_close(got, expected, atol=1e-6, rtol=1e-6)
+
+
+def _adamw_step(model: LayerwiseActionModel) -> None:
+    optimizer = torch.optim.AdamW(model.parameters(), lr=0.05)
+    model.loss(torch.randn(2, 20, 32), torch.rand(2, 4, 3) * 2 - 1).backward()
+    optimizer.step()
+
+
+def _load_other_weights(model: LayerwiseActionModel) -> None:
+    other = _varied_norms(tiny_action_model(num_layers=4, horizon=4, count=2, stride=2))
+    model.llm.load_state_dict(other.llm.state_dict())
+
+
+def _add_lora(model: LayerwiseActionModel) -> None:
+    add_llm_lora(model.llm, 2)
+    for name, param in model.llm.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(param, std=0.5)
+
+
+@pytest.mark.parametrize("change", [_adamw_step, _load_other_weights, _add_lora], ids=["optimizer-step", "load-state-dict", "lora-added"])
+def test_fused_copies_follow_the_weights(change):
+    """Sampling keeps the fused matrices across chunks; once the weights (or the modules) change, the
+    cache's rows match full passes over the new ones instead of running stale copies. (Rows, not actions:
+    DDIM's first step, (x - sqrt(1 - a) noise) / sqrt(a) at t = 99, magnifies the noise's rounding ~2000x.)"""
+    torch.manual_seed(0)
+    model = _varied_norms(tiny_action_model(num_layers=4, horizon=4, count=2, stride=2))
+    prefix, suffixes = torch.randn(2, 20, 32), torch.randn(3, 2, 5, 32)
+    model.eval().sample(prefix)  # builds the copies
+    layers = model.cache_layers.layers
+    model.sample(prefix)
+    assert model.cache_layers.layers is layers  # kept while nothing changed
+    change(model.train())
+    rows = _cache_rows(model.eval(), model.cache_layers, prefix, suffixes)
+    assert model.cache_layers.layers is not layers
+    with torch.no_grad():
+        for suffix, suffix_rows in zip(suffixes, rows):
+            full = model.llm(inputs_embeds=torch.cat([prefix, suffix], dim=1), output_hidden_states=True).hidden_states
+            for layer, got in zip(model.layers, suffix_rows):
+                torch.testing.assert_close(got, full[layer][:, 20:], atol=1e-5, rtol=1e-5)
+    copied = copy.deepcopy(model)  # builds its own copies from its own weights
+    for copied_rows, suffix_rows in zip(_cache_rows(copied, copied.cache_layers, prefix, suffixes), rows):
+        for got, expected in zip(copied_rows, suffix_rows):
+            torch.testing.assert_close(got, expected, atol=0, rtol=0)
+    assert copied.cache_layers.layers[0].projections is not model.cache_layers.layers[0].projections
 
 
 def test_prefix_cache_steps_match_full_passes_layer_by_layer():

@@ -18,7 +18,7 @@ from torch import nn
 from transformers import LlamaModel
 
 from lift3dvla.models.heads import masked_mse
-from lift3dvla.models.prefix_cache import PrefixCache
+from lift3dvla.models.prefix_cache import DecoderLayers, PrefixCache
 
 
 @dataclass(frozen=True)
@@ -144,6 +144,7 @@ class LayerwiseActionModel(nn.Module):
             raise ValueError(f"diffusion.inference_steps must be in [1, diffusion.train_timesteps={train_timesteps}], got {inference_steps}")
         self.llm, self.horizon, self.action_dim, self.inference_steps = llm, horizon, action_dim, inference_steps
         self.use_cache = diffusion.use_cache
+        self.cache_layers = DecoderLayers()  # the prefix cache's fused matrices, kept across chunks
         self.state_proj = nn.Linear(state_dim, width)
         self.timestep_embed = TimestepEmbedding(width)
         self.action_proj = nn.Linear(action_dim, width)
@@ -193,7 +194,6 @@ class LayerwiseActionModel(nn.Module):
         noisy = self.train_scheduler.add_noise(actions, noise, timesteps)
         return masked_mse(self(prefix, noisy, timesteps), noise, mask)
 
-    @torch.no_grad()
     def sample(self, prefix: torch.Tensor, generator: torch.Generator | None = None, use_cache: bool | None = None) -> torch.Tensor:
         """Actions (B, H, A) by DDIM from Gaussian noise.
 
@@ -202,18 +202,21 @@ class LayerwiseActionModel(nn.Module):
         suffix tokens against them (the prefix is causal, so its keys and values do not depend on the
         suffix). Without, every step is a full ``forward``: the reference the cache must match."""
         use_cache = self.use_cache if use_cache is None else use_cache
-        timesteps = self.ddim.timesteps.to(prefix.device)
-        shape = (len(prefix), self.horizon, self.action_dim)
-        x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
-        x = x.to(device=prefix.device, dtype=prefix.dtype)
-        cache = PrefixCache(self.llm, self.layers, prefix.shape[1], 1 + self.horizon) if use_cache else None
-        if cache is not None:
-            tokens = self.timestep_embed(timesteps)  # steps D: the chunk's timestep tokens at once
-        for step, t in enumerate(timesteps):
-            if cache is None:
-                noise = self(prefix, x, t.expand(len(prefix)))
-            else:
-                suffix = self.suffix(x, tokens[step].expand(len(prefix), -1))
-                noise = self.action_heads(cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix))
-            x = self.ddim(step, noise, x)
-        return x
+        # Inference mode: no version counters or view bookkeeping on a cached chunk's ~1300 small torch
+        # calls (7% of its time on the CPU preset).
+        with torch.inference_mode():
+            timesteps = self.ddim.timesteps.to(prefix.device)
+            shape = (len(prefix), self.horizon, self.action_dim)
+            x = torch.randn(shape, generator=generator, device=generator.device if generator else prefix.device)
+            x = x.to(device=prefix.device, dtype=prefix.dtype)
+            cache = PrefixCache(self.llm, self.layers, prefix.shape[1], 1 + self.horizon, self.cache_layers) if use_cache else None
+            if cache is not None:
+                tokens = self.timestep_embed(timesteps)  # steps D: the chunk's timestep tokens at once
+            for step, t in enumerate(timesteps):
+                if cache is None:
+                    noise = self(prefix, x, t.expand(len(prefix)))
+                else:
+                    suffix = self.suffix(x, tokens[step].expand(len(prefix), -1))
+                    noise = self.action_heads(cache.prefill(torch.cat([prefix, suffix], dim=1)) if step == 0 else cache.step(suffix))
+                x = self.ddim(step, noise, x)
+        return x.clone()  # a normal tensor, which callers may edit in place or keep for autograd

@@ -12,10 +12,16 @@
 # Rows: lift3d (the GC-MAE encoder with the preset's LoRA rank, trainable set and pooling), lift3d-scratch
 # (the same architecture fresh, with the same LoRA, trainable set and pooling), pointnet (its own max-pool);
 # and for choosing settings, <trainable set>-<pooling> on the GC-MAE encoder (e.g. all-mean_max),
-# scratch-<set>[-g256]-<pooling> (a fresh encoder without LoRA; g256: 256 groups of 16 points); any row
+# scratch-<set>[-g256|-o10]-<pooling> (a fresh encoder without LoRA; g256: 256 groups of 16 points; o10:
+# offset_scale 10); any row
 # may end in +cosine (lr decayed to 0), +constant, +ema (the weights' moving average, decay 0.99, is
 # checkpointed), +aug (training clouds moved by up to 3 cm, scaled by up to 5%, jittered by 2 mm: the
-# DataModule's augment_*), +shuffle (each training cloud's points in a random order: augment_shuffle), +elr<scale> (the encoder's learning rate times <scale>, e.g. +elr0.1: encoder_lr_scale).
+# DataModule's augment_*), +shuffle (each training cloud's points in a random order: augment_shuffle), +centre (the
+# loaded encoder gains a linear embedding of its token centres: centre_embedding), +abs (its tokenizer reads the points'
+# coordinates too: absolute_points), +elr<scale> (the encoder's learning rate times <scale>, e.g. +elr0.1: encoder_lr_scale),
+# +kp<count> (the head also reads <count> soft-argmax keypoints of the tokens' positions: keypoints), +kpt<temperature>
+# (their softmax's starting temperature: keypoint_temperature). Pooling none (all-none): the head reads the keypoints and
+# the state only.
 # Every other setting is the preset's. RESULTS_SEEDS: training seeds (seed_everything;
 # the demonstrations and their split stay fixed). Runs: runs/policy-mlp-cpu/<prefix><row>-<task>[-s<seed>]
 # (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json, their validation curves
@@ -50,18 +56,20 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
     lift3d-scratch) fresh "$TRAINABLE" --model.init_args.encoder.init_args.lora_rank "$LORA_RANK" ;;  # LoRA too, as lift3d's
     pointnet) args=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder
                     --model.init_args.pooling encoder) ;;  # its own max-pool
-    lora-encoder|lora-mean|lora-mean_max|lift3d-mean_max|all-mean|all-mean_max)
+    lora-encoder|lora-mean|lora-mean_max|lift3d-mean_max|all-mean|all-mean_max|all-none)
       args=(--model.init_args.encoder_path "$ENCODER" --model.init_args.encoder_trainable "${base%%-*}" --model.init_args.pooling "${base#*-}")
       needs_encoder=1 ;;
-    scratch-all-mean_max|scratch-all-g256-mean_max|scratch-lora-mean_max)
+    scratch-all-mean_max|scratch-all-g256-mean_max|scratch-lora-mean_max|scratch-all-o10-mean_max)
       trainable_set=${base#scratch-}; trainable_set=${trainable_set%%-*}; pooling=${base##*-}
       if [[ $base == *-g256-* ]]; then
         fresh "$trainable_set" --model.init_args.encoder.init_args.num_groups 256 --model.init_args.encoder.init_args.group_size 16
+      elif [[ $base == *-o10-* ]]; then
+        fresh "$trainable_set" --model.init_args.encoder.init_args.offset_scale 10
       else
         fresh "$trainable_set"
       fi
       args+=(--model.init_args.pooling "$pooling") ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +elr<scale>)" >&2; exit 2 ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>)" >&2; exit 2 ;;
   esac
   for modifier in ${modifiers//+/ }; do
     case $modifier in
@@ -69,9 +77,15 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
       ema) args+=(--trainer.callbacks+=lightning.pytorch.callbacks.EMAWeightAveraging --trainer.callbacks.decay 0.99) ;;
       aug) args+=(--data.init_args.augment_shift 0.03 --data.init_args.augment_scale 0.05 --data.init_args.augment_jitter 0.002) ;;
       shuffle) args+=(--data.init_args.augment_shuffle true) ;;
+      centre) args+=(--model.init_args.centre_embedding true) ;;
+      abs) args+=(--model.init_args.absolute_points true) ;;
       elr[0-9]*) [[ ${modifier#elr} =~ ^[0-9]*\.?[0-9]+$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +elr takes a number (e.g. +elr0.1)" >&2; exit 2; }
                  args+=(--model.init_args.encoder_lr_scale "${modifier#elr}") ;;
-      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +elr<scale>)" >&2; exit 2 ;;
+      kp[0-9]*) [[ ${modifier#kp} =~ ^[1-9][0-9]*$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +kp takes a positive count (e.g. +kp16)" >&2; exit 2; }
+                args+=(--model.init_args.keypoints "${modifier#kp}") ;;
+      kpt[0-9]*) [[ ${modifier#kpt} =~ ^[0-9]*\.?[0-9]+$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +kpt takes a number (e.g. +kpt0.1)" >&2; exit 2; }
+                 args+=(--model.init_args.keypoint_temperature "${modifier#kpt}") ;;
+      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>)" >&2; exit 2 ;;
     esac
   done
 }

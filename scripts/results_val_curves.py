@@ -3,7 +3,8 @@
     python scripts/results_val_curves.py runs/policy-mlp-cpu/stage2-* --out docs/results/representation/stage2-val.csv
 
 Prints a markdown table (one row per run: val/loss after each epoch, and the mean of the last five)
-and writes the same as CSV.
+and writes the same as CSV. An existing CSV keeps its rows of other runs (a run given again replaces its
+row), so scoring a few new fits does not drop the curves of fits whose event files are gone.
 """
 
 from __future__ import annotations
@@ -42,9 +43,28 @@ def main() -> None:
     for row in rows:
         print("| " + " | ".join(row) + " |")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "w", newline="") as f:
-            csv.writer(f).writerows([header, *rows])
+        write_merged(args.out, header, rows)
+
+
+def write_merged(path: Path, header: list[str], rows: list[list[str]]) -> None:
+    """Write ``rows`` to the CSV at ``path`` after the rows it already holds for other runs; atomic."""
+    kept: list[list[str]] = []
+    if path.exists():
+        with open(path, newline="") as f:
+            old_header, *old_rows = list(csv.reader(f)) or [[]]
+        new_runs = {row[0] for row in rows}
+        kept = [row for row in old_rows if row and row[0] not in new_runs]
+        if len(old_header) > len(header):
+            header = old_header
+
+    def pad(row: list[str]) -> list[str]:  # to the header's epochs; the last column is the mean
+        return [*row[:-1], *[""] * (len(header) - len(row)), row[-1]]
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows([header, *map(pad, kept + rows)])
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

@@ -307,3 +307,53 @@ def test_stage_two_lora_on_an_encoder_with_stage_one_lora_merges_it_first(tmp_pa
     kept = load_lifted_encoder(tmp_path / "encoder.pt").eval()  # no lora_rank: stage 1's adapters stay
     assert {p.shape[0] for n, p in kept.named_parameters() if "lora_A" in n} == {8}
     torch.testing.assert_close(kept(points, camera).tokens, reference)
+
+
+def small_stage1_export(path):
+    """A small fresh lifted encoder exported to ``path`` (a stand-in stage-1 file): a batch of points,
+    their camera poses and the tokens it gives them."""
+    torch.manual_seed(0)
+    encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8).eval()
+    points, camera = torch.rand(2, 64, 3) * 0.4 - 0.2, torch.eye(4).expand(2, 4, 4)
+    encoder.save_export(path)
+    return points, camera, encoder(points, camera).tokens
+
+
+def test_centre_embedding_starts_at_zero_learns_with_the_tokenizer_and_survives_export(tmp_path):
+    """A stage-1 encoder given the centre embedding computes what it did; once its weights move, tokens
+    change linearly with their centres; the export rebuilds it."""
+    from lift3dvla.models import load_encoder, load_lifted_encoder
+
+    points, camera, reference = small_stage1_export(tmp_path / "encoder.pt")
+    stage2 = load_lifted_encoder(tmp_path / "encoder.pt", trainable="lift3d", lora_rank=2, centre_embedding=True).eval()
+    torch.testing.assert_close(stage2(points, camera).tokens, reference, atol=1e-5, rtol=1e-5)
+    assert stage2.centre_embed.weight.requires_grad and stage2.config["centre_embedding"]
+    assert not load_lifted_encoder(tmp_path / "encoder.pt", trainable="lora", lora_rank=2, centre_embedding=True).centre_embed.weight.requires_grad
+    with torch.no_grad():
+        stage2.centre_embed.weight.normal_()
+        centers = torch.rand(2, 8, 3) - 0.5
+        moved = stage2.lifted_positions(centers + 0.1, camera) - stage2.lifted_positions(centers, camera)
+        lifted_only = stage2.lifting(centers + 0.1, stage2.positional_grid(), camera) - stage2.lifting(centers, stage2.positional_grid(), camera)
+        torch.testing.assert_close(moved - lifted_only, (0.1 * stage2.centre_embed.weight.sum(1)).expand_as(moved), atol=1e-5, rtol=1e-5)
+    stage2.save_export(tmp_path / "stage2.pt")
+    rebuilt = load_encoder(tmp_path / "stage2.pt").eval()
+    torch.testing.assert_close(rebuilt(points, camera).tokens, stage2(points, camera).tokens)
+
+
+def test_absolute_points_start_at_zero_then_read_where_the_points_are(tmp_path):
+    """A loaded encoder given the tokenizer's absolute inputs computes what it did; once they have
+    weights, moving every point of a group by the same amount (its offsets unchanged) changes its token."""
+    from lift3dvla.models import load_encoder, load_lifted_encoder
+
+    points, camera, reference = small_stage1_export(tmp_path / "encoder.pt")
+    stage2 = load_lifted_encoder(tmp_path / "encoder.pt", trainable="lift3d", lora_rank=2, absolute_points=True).eval()
+    torch.testing.assert_close(stage2(points, camera).tokens, reference, atol=1e-5, rtol=1e-5)
+    assert stage2.tokenizer.embed.absolute.weight.requires_grad and stage2.config["absolute_points"]
+    embed = stage2.tokenizer.embed
+    offsets, centers = torch.rand(1, 4, 8, 3) - 0.5, torch.rand(1, 4, 3) - 0.5
+    torch.testing.assert_close(embed(offsets, centers), embed(offsets, centers + 0.3))  # zero weights: blind to where
+    with torch.no_grad():
+        embed.absolute.weight.normal_()
+    assert not torch.allclose(embed(offsets, centers), embed(offsets, centers + 0.3), atol=1e-3)
+    stage2.save_export(tmp_path / "stage2.pt")
+    torch.testing.assert_close(load_encoder(tmp_path / "stage2.pt").eval()(points, camera).tokens, stage2(points, camera).tokens)

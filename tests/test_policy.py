@@ -23,6 +23,7 @@ from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
 from lift3dvla.evaluation.intervals import wilson_interval
 from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
 from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
+from lift3dvla.models.heads import TokenKeypoints
 from lift3dvla.policies import MLPPolicy
 from lift3dvla.training import SingleTaskPolicy
 
@@ -233,8 +234,56 @@ def test_pooling_chooses_the_feature_the_head_reads():
         torch.testing.assert_close(features[:, :width], feature)
         torch.testing.assert_close(features[:, width:], policy.state_normalizer(batch["state"]))
     assert not torch.allclose(out.pooled, out.tokens.mean(1))
-    with pytest.raises(ValueError, match="pooling must be one of encoder, mean, max, mean_max"):
+    with pytest.raises(ValueError, match="pooling must be one of encoder, mean, max, mean_max, none"):
         SingleTaskPolicy(pooling="sum", **DIMS)
+
+
+def test_keypoints_are_soft_argmaxes_of_the_token_positions():
+    """Each keypoint is the mean of the tokens' positions under a softmax of a learned score (brute force
+    below); a score that singles out one token puts the keypoint on it; the head reads them beside the
+    pooled feature, they follow the cloud when it moves, and the config rebuilds them."""
+    torch.manual_seed(0)
+    keypoints = TokenKeypoints(embed_dim=5, num_keypoints=3, temperature=np.exp(0.3))
+    tokens, positions = torch.randn(2, 7, 5), torch.randn(2, 7, 3)
+    brute = torch.zeros(2, 3, 3)
+    for b in range(2):
+        for k in range(3):
+            scores = [(keypoints.score.weight[k] @ tokens[b, t] + keypoints.score.bias[k]) / np.exp(0.3) for t in range(7)]
+            weights = torch.softmax(torch.stack(scores), 0)
+            brute[b, k] = sum(weights[t] * positions[b, t] for t in range(7))
+    torch.testing.assert_close(keypoints(tokens, positions), brute.flatten(1))
+    with torch.no_grad():  # keypoint 0 scores feature 0 steeply: it lands on the token where that feature peaks
+        keypoints.score.weight.zero_(), keypoints.score.bias.zero_(), keypoints.score.weight[0, 0].fill_(1e3)
+    peak = tokens[..., 0].argmax(1)
+    torch.testing.assert_close(keypoints(tokens, positions)[:, :3], positions[torch.arange(2), peak])
+
+    encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8)
+    batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 4)}
+    policy = MLPPolicy(encoder, pooling="mean_max", keypoints=4, **DIMS).eval()
+    policy.state_normalizer.fit(torch.rand(10, 4))
+    out = encoder(batch["point_cloud"], batch["camera_to_world"])
+    centers, _ = encoder.tokenizer.group(encoder.normalize_points(batch["point_cloud"]))
+    torch.testing.assert_close(out.positions, centers)  # a lifted token is where its group's centre is
+    features = policy.features(batch)
+    assert policy.head(features).shape == (3, 1, 4)
+    torch.testing.assert_close(features[:, 384:396], policy.keypoints(out.tokens, out.positions))
+    moved = {**batch, "point_cloud": batch["point_cloud"] + torch.tensor([0.05, 0.0, 0.0])}
+    assert not torch.allclose(policy.features(moved)[:, 384:396], features[:, 384:396])
+    rebuilt = MLPPolicy.from_config(policy.config, encoder)
+    rebuilt.load_state_dict(policy.state_dict())
+    torch.testing.assert_close(rebuilt.eval().features(batch), features)
+    only = MLPPolicy(encoder, pooling="none", keypoints=2, keypoint_temperature=0.1, **DIMS).eval()  # keypoints and state alone
+    only.state_normalizer.fit(torch.rand(10, 4))
+    assert only.head(only.features(batch)).shape == (3, 1, 4) and only.features(batch).shape == (3, 6 + 4)
+    assert MLPPolicy.from_config(only.config, encoder).keypoints.log_temperature.exp().item() == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="pooling 'none' leaves the head only the state"):
+        MLPPolicy(encoder, pooling="none", **DIMS)
+    pointnet = PointNetEncoder()(batch["point_cloud"])
+    torch.testing.assert_close(pointnet.positions, PointNetEncoder().workspace(batch["point_cloud"]))
+    with pytest.raises(ValueError, match="keypoints must be >= 0"):
+        MLPPolicy(encoder, keypoints=-1, **DIMS)
+    with pytest.raises(ValueError, match="image patches have no 3D position"):
+        MLPPolicy(LiftedPointEncoder(depth=1, image_path=True), observation="rgb", keypoints=2, **DIMS)
 
 
 def test_the_policy_owns_its_normalisers_fits_them_once_and_records_its_data(small_store_dir):

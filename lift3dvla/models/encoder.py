@@ -20,19 +20,23 @@ DEFAULT_WORKSPACE = METAWORLD_WORKSPACE
 EXPORT_FORMAT = "lift3dvla.encoder/1"
 
 
-Pooling = Literal["encoder", "mean", "max", "mean_max"]
+Pooling = Literal["encoder", "mean", "max", "mean_max", "none"]
 POOLINGS = get_args(Pooling)
 
 
 class EncoderOutput(NamedTuple):
-    """tokens: (B, T, D) per-token features (no prefix tokens); pooled: (B, D) the backbone's pooling."""
+    """tokens: (B, T, D) per-token features (no prefix tokens); pooled: (B, D) the backbone's pooling;
+    positions: (B, T, 3) where each token is, in workspace units (a lifted token's group centre, a PointNet
+    feature's point), None for image patches."""
 
     tokens: torch.Tensor
     pooled: torch.Tensor
+    positions: torch.Tensor | None = None
 
     def pool(self, pooling: Pooling) -> torch.Tensor:
         """One feature per observation: "encoder" (the backbone's own: the ViT's CLS token, PointNet's
-        max-pool), "mean" or "max" over the tokens, or "mean_max" (both, concatenated: 2 D)."""
+        max-pool), "mean" or "max" over the tokens, "mean_max" (both, concatenated: 2 D), or "none" (no feature:
+        (B, 0), for a head that reads the tokens otherwise, e.g. ``TokenKeypoints``)."""
         if pooling == "encoder":
             return self.pooled
         if pooling == "mean":
@@ -41,12 +45,14 @@ class EncoderOutput(NamedTuple):
             return self.tokens.amax(1)
         if pooling == "mean_max":
             return torch.cat([self.tokens.mean(1), self.tokens.amax(1)], dim=-1)
+        if pooling == "none":
+            return self.tokens.new_zeros(self.tokens.shape[0], 0)
         raise ValueError(f"pooling must be one of {', '.join(POOLINGS)}, got {pooling!r}")
 
 
 def pooled_dim(embed_dim: int, pooling: Pooling) -> int:
     """The width of ``EncoderOutput.pool(pooling)`` for tokens of width ``embed_dim``."""
-    return 2 * embed_dim if pooling == "mean_max" else embed_dim
+    return {"mean_max": 2 * embed_dim, "none": 0}.get(pooling, embed_dim)
 
 
 class LiftedPointEncoder(nn.Module):
@@ -71,6 +77,19 @@ class LiftedPointEncoder(nn.Module):
             "lora" (the paper's policy fine-tuning) or "none".
         image_path: whether images go through this encoder (the RGB baseline): only then can the patch
             embedding learn, since point tokens bypass it (and DDP refuses parameters without gradients).
+        centre_embedding: add a linear embedding of each token's centre (workspace units) to its PE_3D,
+            zero at first (``add_centre_embedding``), learning with the tokenizer. Not in the paper: PE_3D
+            is a mean of sinusoids of the centre, and a policy head fitted on 20 demonstrations reads
+            positions between theirs poorly through it. Measured on shelf-place: no gain in success
+            (docs/results.md, "Stage 2: where the block is").
+        offset_scale: the tokenizer's point MLP reads the points' offsets from their centre times this. A
+            CPU-preset group's offsets are ~0.1 workspace units, so at 1 the first layer's products are a
+            third of its biases and the tokens differ little from each other (docs/results.md, "Stage 2:
+            where the block is").
+        absolute_points: the tokenizer's point MLP also reads each point's coordinates beside its offset
+            (``PointGroupEmbed.add_absolute_inputs``), zero at first (``add_absolute_points``), learning with
+            the tokenizer. Not in the paper: the token then carries where its points are, not only where
+            FPS put its centre. Measured on shelf-place: no gain in success (same section).
     """
 
     def __init__(
@@ -90,6 +109,9 @@ class LiftedPointEncoder(nn.Module):
         lora_dropout: float = 0.0,
         trainable: Trainable = "all",
         image_path: bool = False,
+        centre_embedding: bool = False,
+        absolute_points: bool = False,
+        offset_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if trainable not in TRAINABLE_SETS:
@@ -100,15 +122,21 @@ class LiftedPointEncoder(nn.Module):
         self._architecture = {
             "backbone": backbone, "depth": depth, "num_groups": num_groups, "group_size": group_size,
             "workspace_min": workspace_min, "workspace_max": workspace_max, "front_view": front_view, "faces": faces,
-            "scratch_grid": scratch_grid, "image_path": image_path,
+            "scratch_grid": scratch_grid, "image_path": image_path, "centre_embedding": False,
+            "absolute_points": False, "offset_scale": offset_scale,
         }
         self.pretrained_path = pretrained_path  # where the ViT's weights came from (None: from scratch)
         self.vit = create_vit(backbone, pretrained_path, depth, scratch_grid)
         self.image_path = image_path
         self.embed_dim = self.vit.embed_dim
-        self.tokenizer = PointTokenizer(self.embed_dim, num_groups, group_size)
+        self.tokenizer = PointTokenizer(self.embed_dim, num_groups, group_size, offset_scale=offset_scale)
         self.workspace = WorkspaceNormalization(workspace_min, workspace_max)
         self.lifting = VirtualPlaneEmbedding(*self.workspace.box, front_view, faces)
+        self.centre_embed: nn.Linear | None = None
+        if centre_embedding:
+            self.add_centre_embedding()
+        if absolute_points:
+            self.add_absolute_points()
         self.lora_rank, self.lora_alpha, self.lora_dropout = 0, None, 0.0
         if lora_rank > 0:
             self.replace_lora(lora_rank, lora_alpha, lora_dropout)
@@ -138,6 +166,27 @@ class LiftedPointEncoder(nn.Module):
         add_lora(self.vit, rank, alpha, dropout)
         self.lora_rank, self.lora_alpha, self.lora_dropout = rank, alpha, dropout
 
+    def add_centre_embedding(self) -> None:
+        """The linear centre embedding (``centre_embedding``), zero-initialised: the encoder computes what
+        it computed before (a stage-1 encoder loaded for fine-tuning keeps its function) until it learns.
+        Its parameters learn with the tokenizer's (``set_trainable``)."""
+        if self.centre_embed is None:
+            self.centre_embed = nn.Linear(3, self.embed_dim)
+            nn.init.zeros_(self.centre_embed.weight)
+            nn.init.zeros_(self.centre_embed.bias)
+            self._architecture["centre_embedding"] = True
+            if hasattr(self, "trainable"):
+                self.set_trainable(self.trainable)
+
+    def add_absolute_points(self) -> None:
+        """The tokenizer's inputs for the points' coordinates (``absolute_points``), zero-initialised: the
+        encoder computes what it computed before until they learn, with the tokenizer."""
+        if self.tokenizer.embed.absolute is None:
+            self.tokenizer.embed.add_absolute_inputs()
+            self._architecture["absolute_points"] = True
+            if hasattr(self, "trainable"):
+                self.set_trainable(self.trainable)
+
     @property
     def num_prefix_tokens(self) -> int:
         return self.vit.num_prefix_tokens
@@ -147,7 +196,7 @@ class LiftedPointEncoder(nn.Module):
         if trainable not in TRAINABLE_SETS:
             raise ValueError(f"trainable must be one of {TRAINABLE_SETS}, got {trainable!r}")
         for name, param in self.named_parameters():
-            is_lora, is_tokenizer = "lora_" in name, name.startswith("tokenizer.")
+            is_lora, is_tokenizer = "lora_" in name, name.startswith(("tokenizer.", "centre_embed."))
             is_lift3d = name in ("vit.cls_token", "vit.reg_token") or ".norm" in name or name.startswith("vit.norm")
             param.requires_grad = {
                 "all": True,
@@ -171,8 +220,9 @@ class LiftedPointEncoder(nn.Module):
         return positional_grid(self.vit)
 
     def lifted_positions(self, centers: torch.Tensor, camera_to_world: torch.Tensor | None) -> torch.Tensor:
-        """centers: (B, G, 3) in workspace units -> PE_3D (B, G, D)."""
-        return self.lifting(centers, self.positional_grid(), camera_to_world)
+        """centers: (B, G, 3) in workspace units -> PE_3D (B, G, D), plus the centre embedding if any."""
+        positions = self.lifting(centers, self.positional_grid(), camera_to_world)
+        return positions if self.centre_embed is None else positions + self.centre_embed(centers)
 
     def encode_tokens(self, tokens: torch.Tensor, positions: torch.Tensor) -> EncoderOutput:
         """Run the ViT blocks on any subset of point tokens (e.g. GC-MAE's visible ones).
@@ -191,7 +241,7 @@ class LiftedPointEncoder(nn.Module):
     def forward(self, points: torch.Tensor, camera_to_world: torch.Tensor | None = None) -> EncoderOutput:
         """points: (B, N, 3) world frame, camera_to_world: (B, 4, 4) -> tokens (B, G, D), pooled (B, D)."""
         tokens, centers, _ = self.tokenizer(self.normalize_points(points))
-        return self.encode_tokens(tokens, self.lifted_positions(centers, camera_to_world))
+        return self.encode_tokens(tokens, self.lifted_positions(centers, camera_to_world))._replace(positions=centers)
 
     def normalize_images(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> the backbone's input normalisation (its pretrained mean / std)."""

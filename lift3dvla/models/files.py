@@ -106,18 +106,26 @@ def load_lifted_encoder(
     lora_rank: int | None = None,
     lora_alpha: float | None = None,
     lora_dropout: float = 0.0,
+    centre_embedding: bool = False,
+    absolute_points: bool = False,
 ) -> LiftedPointEncoder:
     """A lifted encoder from any file ``load_encoder`` reads, ready for fine-tuning (train mode).
 
     ``lora_rank`` gives the encoder fresh LoRA of that rank (the paper's r = 2): adapters it already has
     (stage 1 on a pretrained backbone: GC-MAE's rank 8) are first merged into the weights, as the
     paper fine-tunes the pretrained encoder with a new rank. Unset, the file's adapters stay and
-    keep learning. ``trainable`` redeclares what learns; everything else comes from the file.
+    keep learning. ``centre_embedding`` adds the encoder's linear centre embedding, zero at first, if
+    the file has none, ``absolute_points`` the tokenizer's inputs for the points' coordinates, zero at
+    first. ``trainable`` redeclares what learns; everything else comes from the file.
     """
     encoder = load_encoder(path)
     if not isinstance(encoder, LiftedPointEncoder):
         raise ValueError(f"{path} holds a {type(encoder).__name__}, not a lifted encoder (LiftedPointEncoder)")
     if lora_rank:
         encoder.replace_lora(lora_rank, lora_alpha, lora_dropout)
+    if centre_embedding:
+        encoder.add_centre_embedding()
+    if absolute_points:
+        encoder.add_absolute_points()
     encoder.set_trainable(trainable or encoder.trainable)
     return encoder.train()

@@ -212,7 +212,7 @@ class GCMAEModel(nn.Module):
         """Mask, encode the visible tokens, decode both branches and score them (losses in workspace units)."""
         encoder = self.encoder
         centers, neighborhoods, future = frames
-        tokens = encoder.tokenizer.embed(neighborhoods)
+        tokens = encoder.tokenizer.embed(neighborhoods, centers)
         positions = encoder.lifted_positions(centers, camera_to_world)
         mask = mask_tokens(centers, self.mask_ratio, self.mask_type, generator)
         visible = self.encode_visible(tokens, positions, mask)

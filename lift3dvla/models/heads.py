@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -45,3 +47,28 @@ class MLPActionHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.mlp(features).view(-1, self.horizon, self.action_dim)
+
+
+class TokenKeypoints(nn.Module):
+    """Spatial soft-argmax over a set of tokens (Levine et al. 2016's keypoints, robomimic's
+    ``SpatialSoftmax``, read over tokens instead of a feature map): ``num_keypoints`` learned scores per
+    token, a softmax over the tokens for each, and each keypoint the expected position under its softmax.
+
+    tokens (B, T, D), positions (B, T, 3) -> (B, 3 K). A head reads positions from this linearly in the
+    tokens' positions, so it interpolates between the positions it was trained on; read from pooled
+    sinusoidal embeddings it need not (docs/results.md, "Stage 2: where the block is"). The temperature
+    learns (robomimic's ``learnable_temperature``) from ``temperature``: at 1, the scores of LayerNorm-scale
+    tokens spread the softmax over all tokens and every keypoint starts at their centroid.
+    """
+
+    def __init__(self, embed_dim: int, num_keypoints: int, temperature: float = 1.0) -> None:
+        super().__init__()
+        if num_keypoints < 1 or not temperature > 0:
+            raise ValueError(f"num_keypoints must be >= 1 and temperature > 0, got {num_keypoints} and {temperature}")
+        self.score = nn.Linear(embed_dim, num_keypoints)
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
+        self.num_keypoints = num_keypoints
+
+    def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        weights = torch.softmax(self.score(tokens).float() / self.log_temperature.exp(), dim=1)  # B T K
+        return torch.einsum("btk,btc->bkc", weights, positions.float()).flatten(1)

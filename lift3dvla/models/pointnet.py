@@ -13,7 +13,8 @@ class PointNetEncoder(nn.Module):
     """Shared per-point MLP with max-pooling over the cloud (as 3D Diffusion Policy's DP3 encoder:
     LayerNorm between layers, a normalised projection at the end).
 
-    points: (B, N, 3) world frame -> EncoderOutput(tokens (B, N, D) per-point features, pooled (B, D)).
+    points: (B, N, 3) world frame -> EncoderOutput(tokens (B, N, D) per-point features, pooled (B, D),
+    positions (B, N, 3) the points in workspace units).
     Same call signature as LiftedPointEncoder, so policies take either.
     """
 
@@ -37,8 +38,9 @@ class PointNetEncoder(nn.Module):
         self.workspace = WorkspaceNormalization(workspace_min, workspace_max)
 
     def forward(self, points: torch.Tensor, camera_to_world: torch.Tensor | None = None) -> EncoderOutput:
-        features = self.point_mlp(self.workspace(points))  # B N C
-        return EncoderOutput(features, self.proj(features.max(dim=1).values))
+        points = self.workspace(points)
+        features = self.point_mlp(points)  # B N C
+        return EncoderOutput(features, self.proj(features.max(dim=1).values), points)
 
     @classmethod
     def from_config(cls, config: dict) -> "PointNetEncoder":

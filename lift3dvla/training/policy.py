@@ -19,11 +19,17 @@ from lift3dvla.training.optim import adamw_cosine, parameter_groups
 LrSchedule = Literal["constant", "cosine"]
 
 
-def stage1_encoder(encoder_path: str | None, encoder: nn.Module | None, trainable: Trainable, lora_rank: int) -> nn.Module | None:
+def stage1_encoder(
+    encoder_path: str | None, encoder: nn.Module | None, trainable: Trainable, lora_rank: int,
+    centre_embedding: bool = False, absolute_points: bool = False,
+) -> nn.Module | None:
     """The encoder a policy fine-tunes: the stage-1 export or GC-MAE checkpoint at ``encoder_path``, with
-    ``trainable`` and fresh LoRA of ``lora_rank`` (0: the file's own), else the ``encoder`` given."""
+    ``trainable``, fresh LoRA of ``lora_rank`` (0: the file's own), the centre embedding and the
+    tokenizer's absolute inputs if asked (``LiftedPointEncoder.add_centre_embedding``,
+    ``add_absolute_points``), else the ``encoder`` given."""
     if encoder_path is not None:
-        return load_lifted_encoder(encoder_path, trainable=trainable, lora_rank=lora_rank or None)
+        return load_lifted_encoder(encoder_path, trainable=trainable, lora_rank=lora_rank or None,
+                                   centre_embedding=centre_embedding, absolute_points=absolute_points)
     return encoder
 
 
@@ -90,11 +96,17 @@ class SingleTaskPolicy(DemonstrationPolicy):
         encoder: used when ``encoder_path`` is None: a fresh LiftedPointEncoder (the no-pretraining
             ablation; set its ``trainable``), a PointNetEncoder (the paper's PointNet row; the default),
             or the lifted encoder's image path with ``observation: rgb`` (the RGB baseline).
-        observation, pooling, horizon, execute_steps, hidden_dim, num_layers: see ``MLPPolicy``.
+        observation, pooling, horizon, execute_steps, hidden_dim, num_layers, keypoints, keypoint_temperature:
+            see ``MLPPolicy``.
         lr: Adam's learning rate (paper: 1e-3). lr_schedule: "constant" (the paper's, for 100 epochs with
             the best of 20 rollout evaluations kept) or "cosine" (decayed to 0 over the fit, stepped every
             batch: the last epoch's weights stop moving, so a fit scored from its last checkpoint is not
             scored at a random point of its last-iterate noise; docs/results.md, "Stage-2 budget").
+        centre_embedding: with ``encoder_path``, give the loaded encoder a linear embedding of its token
+            centres, zero at first (``LiftedPointEncoder``'s ``centre_embedding``; a fresh ``encoder`` takes
+            its own argument).
+        absolute_points: with ``encoder_path``, let the loaded encoder's tokenizer read its points'
+            coordinates beside their offsets, zero at first (``LiftedPointEncoder``'s ``absolute_points``).
         encoder_lr_scale: the encoder's learning rate as a fraction of ``lr`` (1: one rate for all). A
             pretrained encoder fine-tuned at the head's rate can lose what pretraining put in it within
             the first steps, while the head is still random (docs/results.md, "Stage-2 learning rates").
@@ -117,6 +129,10 @@ class SingleTaskPolicy(DemonstrationPolicy):
         lr: float = 1e-3,
         lr_schedule: LrSchedule = "constant",
         encoder_lr_scale: float = 1.0,
+        centre_embedding: bool = False,
+        absolute_points: bool = False,
+        keypoints: int = 0,
+        keypoint_temperature: float = 1.0,
     ) -> None:
         super().__init__()
         if lr_schedule not in get_args(LrSchedule):
@@ -125,11 +141,16 @@ class SingleTaskPolicy(DemonstrationPolicy):
             raise ValueError(f"encoder_lr_scale must be > 0 (to freeze the encoder: encoder_trainable), got {encoder_lr_scale}")
         # The policy is rebuilt from the record in each checkpoint (load_policy), not from these.
         self.save_hyperparameters(ignore=["encoder"])
-        encoder = stage1_encoder(encoder_path, encoder, encoder_trainable, lora_rank)
+        for name, on in (("centre_embedding", centre_embedding), ("absolute_points", absolute_points)):
+            if on and encoder_path is None:
+                raise ValueError(f"{name} applies to the encoder loaded from encoder_path; a fresh encoder takes "
+                                 f"--model.init_args.encoder.init_args.{name}")
+        encoder = stage1_encoder(encoder_path, encoder, encoder_trainable, lora_rank, centre_embedding, absolute_points)
         if encoder is None and observation == "rgb":
             raise ValueError("observation='rgb' needs `encoder`: a LiftedPointEncoder with image_path=True")
         encoder = encoder if encoder is not None else PointNetEncoder()
-        self.policy = MLPPolicy(encoder, state_dim, action_dim, observation, pooling, horizon, execute_steps, hidden_dim, num_layers)
+        self.policy = MLPPolicy(encoder, state_dim, action_dim, observation, pooling, horizon, execute_steps, hidden_dim, num_layers,
+                                keypoints, keypoint_temperature)
         self.lr, self.lr_schedule, self.encoder_lr_scale = lr, lr_schedule, encoder_lr_scale
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict:

@@ -28,7 +28,7 @@ def test_condensed_parse_error_names_the_innermost_field():
 @pytest.mark.parametrize(
     "args,phrase",
     [
-        (["--model.init_args.pooling", "foo"], "lift3dvla fit: pooling: Expected a typing.Literal['encoder', 'mean', 'max', 'mean_max']"),
+        (["--model.init_args.pooling", "foo"], "lift3dvla fit: pooling: Expected a typing.Literal['encoder', 'mean', 'max', 'mean_max', 'none']"),
         (["--model.init_args.encoder_trainable", "most"], "lift3dvla fit: encoder_trainable: Expected a typing.Literal"),
         (["--model.init_args.execute_steps", "3"], "lift3dvla fit: execute_steps must be in [1, horizon=1], got 3"),
         (["--model.init_args.encoder_path", "no/such/encoder.pt"], "lift3dvla fit: encoder file no/such/encoder.pt does not exist"),

@@ -23,12 +23,14 @@ class AdamWConfig:
 
 
 def parameter_groups(
-    module: nn.Module, lr: float, weight_decay: float, lr_scales: Mapping[nn.Module, float] | None = None
+    module: nn.Module, lr: float, weight_decay: float, lr_scales: Mapping[nn.Module, float] | None = None,
+    split_decay: bool = True,
 ) -> list[dict]:
     """The optimiser's parameter groups over ``module``'s trainable parameters: weight decay on matrices
     only (no decay on norms, biases and embeddings, the 1-D tensors, as in MAE / timm), and each
     submodule of ``lr_scales`` at ``lr`` times its scale (e.g. a pretrained encoder fine-tuned slower than
-    the head on top of it)."""
+    the head on top of it). For each scale, the matrices' group comes first; ``split_decay`` False keeps
+    one group per scale (the constant-rate Adam's single group, so its older checkpoints resume)."""
     scale_of: dict[int, float] = {}
     for submodule, scale in (lr_scales or {}).items():
         if not scale > 0:
@@ -37,12 +39,14 @@ def parameter_groups(
     params = [p for p in module.parameters() if p.requires_grad]
     if not params:
         raise ValueError("no trainable parameters: check the encoder's `trainable` setting")
-    groups: dict[tuple[float, bool], list[nn.Parameter]] = {}
+    groups: dict[float, dict[bool, list[nn.Parameter]]] = {}
     for p in params:
-        groups.setdefault((scale_of.get(id(p), 1.0), p.ndim >= 2), []).append(p)
+        groups.setdefault(scale_of.get(id(p), 1.0), {True: [], False: []})[p.ndim >= 2 or not split_decay].append(p)
     return [
         {"params": ps, "lr": lr * scale, "weight_decay": weight_decay if decays else 0.0}
-        for (scale, decays), ps in groups.items()
+        for scale, by_decay in groups.items()
+        for decays, ps in by_decay.items()
+        if ps
     ]
 
 

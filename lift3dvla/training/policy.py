@@ -157,4 +157,4 @@ class SingleTaskPolicy(DemonstrationPolicy):
         scales = {self.policy.encoder: self.encoder_lr_scale}
         if self.lr_schedule == "cosine":  # AdamW without weight decay is Adam
             return adamw_cosine(self, self.lr, weight_decay=0.0, betas=(0.9, 0.999), warmup_fraction=0.0, lr_scales=scales)
-        return torch.optim.Adam(parameter_groups(self, self.lr, weight_decay=0.0, lr_scales=scales), lr=self.lr)
+        return torch.optim.Adam(parameter_groups(self, self.lr, weight_decay=0.0, lr_scales=scales, split_decay=False), lr=self.lr)

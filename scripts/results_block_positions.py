@@ -113,11 +113,12 @@ def keypoint_probe_errors(train: tuple[torch.Tensor, torch.Tensor], train_y: np.
         return (keypoint(*test)[:, :2] - torch.from_numpy(test_y).float()).norm(dim=1).numpy()
 
 
-def nearest_keypoint(policy, frames: list[dict], objects: np.ndarray) -> str:
-    """Where a policy's own keypoints lie on ``frames``: the one nearest ``objects`` (E, 3) on average."""
-    tokens, positions = encoded_tokens(policy, frames)
+def nearest_keypoint(policy, encoded: tuple[torch.Tensor, torch.Tensor], objects: np.ndarray) -> str:
+    """Where a policy's own keypoints lie on frames ``encoded`` (``encoded_tokens``): the one nearest
+    ``objects`` (E, 3) on average."""
+    tokens, positions = encoded
     with torch.no_grad():
-        keypoints = policy.keypoints(tokens, positions).view(len(frames), -1, 3).numpy()  # world frame, as the positions
+        keypoints = policy.keypoints(tokens, positions).view(len(tokens), -1, 3).numpy()  # world frame, as the positions
     distance = np.linalg.norm(keypoints - objects[:, None], axis=-1).mean(0)
     k = int(distance.argmin())
     corr = [np.corrcoef(keypoints[:, k, axis], objects[:, axis])[0, 1] for axis in (0, 1)]
@@ -200,11 +201,12 @@ def main() -> None:
             path = Path(run) / "checkpoints/last.ckpt" if Path(run).is_dir() else Path(run)
             policy = EncoderFeatures(path) if path.suffix == ".pt" else load_policy(path).eval()
             errors = 100 * ridge_errors(pooled_features(policy, frames), positions, episode_of, pooled_features(policy, first_frames), objects[:, :2])
-            probe = 100 * keypoint_probe_errors(encoded_tokens(policy, frames), positions, encoded_tokens(policy, first_frames), objects[:, :2])
+            first_encoded = encoded_tokens(policy, first_frames)  # read by the probe and by the keypoints' note
+            probe = 100 * keypoint_probe_errors(encoded_tokens(policy, frames), positions, first_encoded, objects[:, :2])
             cells = [f"{e[~far].mean():.2f} | {e[far].mean():.2f} | {e.mean():.2f}" for e in (errors, probe)]
             print(f"| {Path(run).name} | {cells[0]} | {cells[1]} |", flush=True)
             if getattr(policy, "keypoints", None) is not None:
-                notes.append(f"- {Path(run).name}: {nearest_keypoint(policy, first_frames, objects)}")
+                notes.append(f"- {Path(run).name}: {nearest_keypoint(policy, first_encoded, objects)}")
         print("\n".join(notes))
     print(f"training demonstrations' object x: {np.array2string(np.sort(demos[:, 0]), precision=3)}")
 

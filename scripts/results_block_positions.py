@@ -59,41 +59,34 @@ def near_rates(pattern: str) -> tuple[list[int], np.ndarray]:
     return seeds, np.mean(rates, axis=0)
 
 
-def pooled_features(policy, frames: list[dict]) -> np.ndarray:
-    """(F, C): the pooled encoder feature (the head's input without the state) of each observation."""
-    out = []
-    with torch.no_grad():
-        for i in range(0, len(frames), 32):
-            chunk = frames[i : i + 32]
-            batch = {key: torch.from_numpy(np.stack([f[key] for f in chunk])).float() for key in ("point_cloud", "state", "camera_to_world")}
-            out.append(policy.features(batch)[:, : -batch["state"].shape[1]])
-    return torch.cat(out).numpy()
-
-
 class EncoderFeatures:
-    """A stage-1 encoder read as a policy's feature would be (``features``: mean_max pooling, then the
-    state, which ``pooled_features`` drops again)."""
+    """A stage-1 encoder read as a policy reads it (``MLPPolicy.encode`` and ``observed``: mean_max pooling)."""
 
     def __init__(self, path: Path) -> None:
         from lift3dvla.models import load_encoder
 
         self.encoder = load_encoder(path).eval()
 
-    def features(self, batch: dict) -> torch.Tensor:
-        return torch.cat([self.encoder(batch["point_cloud"], batch["camera_to_world"]).pool("mean_max"), batch["state"]], -1)
+    def encode(self, batch: dict):
+        return self.encoder(batch["point_cloud"], batch["camera_to_world"])
+
+    def observed(self, out) -> torch.Tensor:
+        return out.pool("mean_max")
 
 
-def encoded_tokens(policy, frames: list[dict]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The encoder's output tokens (F, T, D) and their positions in the world frame (F, T, 3)."""
-    tokens, positions = [], []
+def encoded(policy, frames: list[dict]) -> tuple[np.ndarray, tuple[torch.Tensor, torch.Tensor]]:
+    """Each frame encoded once: the feature the head reads of it (F, C; without the state), and the
+    encoder's output tokens (F, T, D) with their positions in the world frame (F, T, 3)."""
+    observed, tokens, positions = [], [], []
     workspace = policy.encoder.workspace
     with torch.no_grad():
         for i in range(0, len(frames), 32):
             chunk = frames[i : i + 32]
-            out = policy.encoder(*(torch.from_numpy(np.stack([f[key] for f in chunk])).float() for key in ("point_cloud", "camera_to_world")))
+            out = policy.encode({key: torch.from_numpy(np.stack([f[key] for f in chunk])).float() for key in ("point_cloud", "camera_to_world")})
+            observed.append(policy.observed(out))
             tokens.append(out.tokens)
             positions.append(out.positions * workspace.scale + workspace.center)
-    return torch.cat(tokens), torch.cat(positions)
+    return torch.cat(observed).numpy(), (torch.cat(tokens), torch.cat(positions))
 
 
 def keypoint_probe_errors(train: tuple[torch.Tensor, torch.Tensor], train_y: np.ndarray, test: tuple[torch.Tensor, torch.Tensor],
@@ -114,11 +107,12 @@ def keypoint_probe_errors(train: tuple[torch.Tensor, torch.Tensor], train_y: np.
 
 
 def nearest_keypoint(policy, encoded: tuple[torch.Tensor, torch.Tensor], objects: np.ndarray) -> str:
-    """Where a policy's own keypoints lie on frames ``encoded`` (``encoded_tokens``): the one nearest
+    """Where a policy's own keypoints lie on frames ``encoded`` (tokens and positions: ``encoded``): the one nearest
     ``objects`` (E, 3) on average."""
     tokens, positions = encoded
     with torch.no_grad():
-        keypoints = policy.keypoints(tokens, positions).view(len(tokens), -1, 3).numpy()  # world frame, as the positions
+        # world frame, as the positions; each keypoint's position first, then (keypoint_features) its mean token
+        keypoints = policy.keypoints(tokens, positions).view(len(tokens), policy.keypoints.num_keypoints, -1)[..., :3].numpy()
     distance = np.linalg.norm(keypoints - objects[:, None], axis=-1).mean(0)
     k = int(distance.argmin())
     corr = [np.corrcoef(keypoints[:, k, axis], objects[:, axis])[0, 1] for axis in (0, 1)]
@@ -188,7 +182,7 @@ def main() -> None:
         print(f"- {n}: near the object in {rates[n][~far].mean():.0%} of the rest, {rates[n][far].mean():.0%} of those; "
               f"correlation of the rate with the distance {np.corrcoef(rates[n], nearest)[0, 1]:+.2f}")
     if args.features:
-        from lift3dvla.evaluation import load_policy
+        from lift3dvla.evaluation import load_policy, run_checkpoint
 
         torch.set_num_threads(1)
         frames = [{"point_cloud": store.read("point_cloud", t), "state": store.read("state", t), "camera_to_world": pose} for _, t in demo_frames]
@@ -198,15 +192,15 @@ def main() -> None:
         print("\n| policy | object position error from its features (cm): near | far | all | keypoint probe: near | far | all |\n"
               "|---|---|---|---|---|---|---|")
         for run in args.features:
-            path = Path(run) / "checkpoints/last.ckpt" if Path(run).is_dir() else Path(run)
+            path = run_checkpoint(run)
             policy = EncoderFeatures(path) if path.suffix == ".pt" else load_policy(path).eval()
-            errors = 100 * ridge_errors(pooled_features(policy, frames), positions, episode_of, pooled_features(policy, first_frames), objects[:, :2])
-            first_encoded = encoded_tokens(policy, first_frames)  # read by the probe and by the keypoints' note
-            probe = 100 * keypoint_probe_errors(encoded_tokens(policy, frames), positions, first_encoded, objects[:, :2])
+            (train_x, train_tokens), (test_x, test_tokens) = encoded(policy, frames), encoded(policy, first_frames)
+            errors = 100 * ridge_errors(train_x, positions, episode_of, test_x, objects[:, :2])
+            probe = 100 * keypoint_probe_errors(train_tokens, positions, test_tokens, objects[:, :2])
             cells = [f"{e[~far].mean():.2f} | {e[far].mean():.2f} | {e.mean():.2f}" for e in (errors, probe)]
             print(f"| {Path(run).name} | {cells[0]} | {cells[1]} |", flush=True)
             if getattr(policy, "keypoints", None) is not None:
-                notes.append(f"- {Path(run).name}: {nearest_keypoint(policy, first_encoded, objects)}")
+                notes.append(f"- {Path(run).name}: {nearest_keypoint(policy, test_tokens, objects)}")
         print("\n".join(notes))
     print(f"training demonstrations' object x: {np.array2string(np.sort(demos[:, 0]), precision=3)}")
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from lift3dvla.data import ActionChunkDataModule
-from lift3dvla.evaluation import load_policy
+from lift3dvla.evaluation import load_policy, run_checkpoint
 
 
 def resampled(points: torch.Tensor, generator: torch.Generator, keep: float) -> torch.Tensor:
@@ -59,7 +59,7 @@ def main() -> None:
     parser.add_argument("--val-episodes", type=float, default=0.1, help="as the fits' DataModule (the CPU presets: 0.1)")
     parser.add_argument("--seed", type=int, default=0, help="the episode split's seed, as the fits'; also the draws'")
     args = parser.parse_args()
-    checkpoints = [p / "checkpoints/last.ckpt" if p.is_dir() else p for p in args.policies]
+    checkpoints = [run_checkpoint(p) for p in args.policies]
     missing = [str(p) for p in checkpoints if not p.is_file()]
     if missing:
         parser.error(f"policies: no checkpoint at {', '.join(missing)}")

@@ -20,9 +20,12 @@
 # loaded encoder gains a linear embedding of its token centres: centre_embedding), +abs (its tokenizer reads the points'
 # coordinates too: absolute_points), +elr<scale> (the encoder's learning rate times <scale>, e.g. +elr0.1: encoder_lr_scale),
 # +kp<count> (the head also reads <count> soft-argmax keypoints of the tokens' positions: keypoints), +kpt<temperature>
-# (their softmax's starting temperature: keypoint_temperature). Pooling none (all-none): the head reads the keypoints and
-# the state only.
-# Every other setting is the preset's. RESULTS_SEEDS: training seeds (seed_everything;
+# (their softmax's starting temperature: keypoint_temperature), +kpf (each keypoint also carries its softmax's mean
+# token: keypoint_features; with all-none, attention pooling), +tpn<width> (a PointNet over the tokens and their
+# positions, that wide: token_pointnet). Pooling none (all-none): the head reads the keypoints or the token PointNet,
+# and the state, only.
+# Every other setting is the preset's. DATA_DIR with RESULTS_EPISODES: another set of demonstrations (collected
+# from the same seeds, so its first 20 are runs/data/paper13's). RESULTS_SEEDS: training seeds (seed_everything;
 # the demonstrations and their split stay fixed). Runs: runs/policy-mlp-cpu/<prefix><row>-<task>[-s<seed>]
 # (no suffix for seed 0), eval files $RESULTS_OUT/<same name>.json, their validation curves
 # $RESULTS_OUT/<prefix>val-curves.csv. Rerunning skips what is done; fits
@@ -32,6 +35,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-.venv/bin/python}
 DATA=${DATA_DIR:-runs/data/paper13}
+EPISODES=${RESULTS_EPISODES:-20}  # demonstrations per task in $DATA (another DATA_DIR for another count)
 OUT=${RESULTS_OUT:-docs/results/single-task}
 PREFIX=${RESULTS_PREFIX:-table-}
 TASKS=${RESULTS_TASKS:-hand-insert,shelf-place,push-wall,button-press,drawer-open,reach}  # hard tasks first
@@ -69,7 +73,7 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
         fresh "$trainable_set"
       fi
       args+=(--model.init_args.pooling "$pooling") ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>)" >&2; exit 2 ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +tpn<width>)" >&2; exit 2 ;;
   esac
   for modifier in ${modifiers//+/ }; do
     case $modifier in
@@ -85,7 +89,10 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
                 args+=(--model.init_args.keypoints "${modifier#kp}") ;;
       kpt[0-9]*) [[ ${modifier#kpt} =~ ^[0-9]*\.?[0-9]+$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +kpt takes a number (e.g. +kpt0.1)" >&2; exit 2; }
                  args+=(--model.init_args.keypoint_temperature "${modifier#kpt}") ;;
-      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>)" >&2; exit 2 ;;
+      kpf) args+=(--model.init_args.keypoint_features true) ;;
+      tpn[0-9]*) [[ ${modifier#tpn} =~ ^[1-9][0-9]*$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +tpn takes a positive width (e.g. +tpn256)" >&2; exit 2; }
+                 args+=(--model.init_args.token_pointnet "${modifier#tpn}") ;;
+      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +tpn<width>)" >&2; exit 2 ;;
     esac
   done
 }
@@ -99,6 +106,9 @@ done
 for seed in ${SEEDS//,/ } ${EVAL_SEEDS//,/ }; do
   [[ $seed =~ ^[0-9]+$ ]] || { echo "RESULTS_SEEDS / RESULTS_EVAL_SEEDS: '$seed' is not a non-negative integer" >&2; exit 2; }
 done
+[[ $EPISODES =~ ^[1-9][0-9]*$ ]] || { echo "RESULTS_EPISODES: '$EPISODES' is not a positive integer" >&2; exit 2; }
+[ "$DATA" != runs/data/paper13 ] || [ "$EPISODES" = 20 ] || {
+  echo "RESULTS_EPISODES: runs/data/paper13 holds the stage-1 encoder's 20 demonstrations per task (allowed: 20; set DATA_DIR for $EPISODES)" >&2; exit 2; }
 if [ "$OUT" = docs/results/single-task ]; then
   for seed in ${EVAL_SEEDS//,/ }; do
     [[ " ${SELECTION_SEEDS[*]} " == *" $seed "* ]] && { echo "RESULTS_EVAL_SEEDS: seed $seed chose stage-2 settings (scripts/results_stage2.sh) and cannot score the table (allowed: any other, the protocol's 1,2)" >&2; exit 2; }
@@ -110,8 +120,8 @@ CLI=("$PYTHON" -m lift3dvla.cli)
 log() { echo "== $(date +%H:%M:%S) $*"; }
 mkdir -p "$OUT"
 
-log "collect 20 demonstrations of the 13 paper tasks into $DATA (done: nothing to do)"
-"${CLI[@]}" collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 --no-rgb --workers 2 --no-progress
+log "collect $EPISODES demonstrations of $TASKS into $DATA (done: nothing to do)"
+"${CLI[@]}" collect --tasks "$TASKS" --episodes "$EPISODES" --out "$DATA" --seed 0 --no-rgb --workers 2 --no-progress
 
 runs=()
 for task in ${TASKS//,/ }; do

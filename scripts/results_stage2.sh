@@ -15,4 +15,4 @@ TASK=${STAGE2_TASK:-shelf-place}
 ROWS=${STAGE2_ROWS:-pointnet+constant,pointnet+cosine,all-mean_max+cosine}
 SEEDS=${STAGE2_SEEDS:-0,1,2}
 RESULTS_TASKS=$TASK RESULTS_ROWS=$ROWS RESULTS_SEEDS=$SEEDS RESULTS_EVAL_SEEDS=3,4 RESULTS_OUT=docs/results/stage2 \
-  RESULTS_PREFIX=stage2- bash scripts/results_single_task.sh
+  RESULTS_PREFIX=${RESULTS_PREFIX:-stage2-} bash scripts/results_single_task.sh

@@ -23,7 +23,7 @@ from lift3dvla.evaluation import evaluate, load_policy, run_episode, summarize
 from lift3dvla.evaluation.intervals import wilson_interval
 from lift3dvla.evaluation.metaworld_agent import MetaWorldAgent
 from lift3dvla.models import LiftedPointEncoder, PointNetEncoder
-from lift3dvla.models.heads import TokenKeypoints
+from lift3dvla.models.heads import TokenKeypoints, TokenPointNet
 from lift3dvla.policies import MLPPolicy
 from lift3dvla.training import SingleTaskPolicy
 
@@ -276,6 +276,16 @@ def test_keypoints_are_soft_argmaxes_of_the_token_positions():
     only.state_normalizer.fit(torch.rand(10, 4))
     assert only.head(only.features(batch)).shape == (3, 1, 4) and only.features(batch).shape == (3, 6 + 4)
     assert MLPPolicy.from_config(only.config, encoder).keypoints.log_temperature.exp().item() == pytest.approx(0.1)
+    attention = MLPPolicy(encoder, pooling="none", keypoints=2, keypoint_features=True, **DIMS).eval()  # attention pooling
+    attention.state_normalizer.fit(torch.rand(10, 4))
+    weights = torch.softmax(attention.keypoints.score(out.tokens), dim=1)  # B T K, temperature 1
+    values = torch.cat([out.positions, out.tokens], -1)  # each keypoint: where, then what, under its softmax
+    attended = torch.stack([(weights[:, :, k, None] * values).sum(1) for k in range(2)], 1)
+    torch.testing.assert_close(attention.features(batch)[:, :-4], attended.flatten(1))
+    assert attention.features(batch).shape == (3, 2 * (3 + 192) + 4)
+    assert MLPPolicy.from_config(attention.config, encoder).keypoints.with_features
+    with pytest.raises(ValueError, match="keypoint_features needs keypoints"):
+        MLPPolicy(encoder, keypoint_features=True, **DIMS)
     with pytest.raises(ValueError, match="pooling 'none' leaves the head only the state"):
         MLPPolicy(encoder, pooling="none", **DIMS)
     pointnet = PointNetEncoder()(batch["point_cloud"])
@@ -284,6 +294,55 @@ def test_keypoints_are_soft_argmaxes_of_the_token_positions():
         MLPPolicy(encoder, keypoints=-1, **DIMS)
     with pytest.raises(ValueError, match="image patches have no 3D position"):
         MLPPolicy(LiftedPointEncoder(depth=1, image_path=True), observation="rgb", keypoints=2, **DIMS)
+
+
+def test_the_token_pointnet_reads_where_the_marked_token_is_which_pooling_cannot():
+    """TokenPointNet is the max over tokens of one shared MLP (brute force, one token at a time), blind to
+    the tokens' order and not to their positions; trained on sets where one token is marked, it learns
+    the marked token's position, which a linear map of the mean-pooled tokens and positions cannot."""
+    torch.manual_seed(0)
+    readout = TokenPointNet(embed_dim=4, width=32)
+    tokens, positions = torch.randn(2, 9, 4), torch.randn(2, 9, 3)
+    brute = torch.stack([torch.stack([readout.mlp(torch.cat([tokens[b, t], positions[b, t]])[None])[0]
+                                      for t in range(9)]).amax(0) for b in range(2)])
+    torch.testing.assert_close(readout(tokens, positions), brute)
+    order = torch.randperm(9)
+    torch.testing.assert_close(readout(tokens[:, order], positions[:, order]), readout(tokens, positions))
+    assert not torch.allclose(readout(tokens, positions + torch.tensor([0.3, 0.0, 0.0])), readout(tokens, positions))
+
+    sets, size = 512, 12
+    tokens, positions = torch.zeros(sets, size, 4), torch.rand(sets, size, 3) * 2 - 1
+    marked = torch.randint(size, (sets,))
+    tokens[torch.arange(sets), marked, 0] = 1.0
+    target = positions[torch.arange(sets), marked, :1]  # the marked token's x
+
+    def fitted_error(features, parameters: list, width: int) -> float:
+        """The training MSE / variance of a linear head on ``features()`` (B, width), fitted with ``parameters``."""
+        head = torch.nn.Linear(width, 1)
+        optimizer = torch.optim.Adam([*parameters, *head.parameters()], lr=3e-3)
+        for _ in range(400):
+            optimizer.zero_grad()
+            loss = (head(features()) - target).square().mean()
+            loss.backward()
+            optimizer.step()
+        return loss.item() / target.var().item()
+
+    readout = TokenPointNet(4, 32)
+    assert fitted_error(lambda: readout(tokens, positions), list(readout.parameters()), 32) < 0.1
+    mean_pooled = torch.cat([tokens, positions], -1).mean(1)
+    assert fitted_error(lambda: mean_pooled, [], 7) > 0.5
+
+    encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8)  # the policy reads it after the pooled feature
+    batch = {"point_cloud": torch.rand(3, 64, 3), "camera_to_world": torch.eye(4).expand(3, 4, 4), "state": torch.rand(3, 4)}
+    policy = MLPPolicy(encoder, pooling="none", token_pointnet=16, **DIMS).eval()
+    policy.state_normalizer.fit(torch.rand(10, 4))
+    out = encoder(batch["point_cloud"], batch["camera_to_world"])
+    torch.testing.assert_close(policy.observed(out), policy.token_pointnet(out.tokens, out.positions))
+    rebuilt = MLPPolicy.from_config(policy.config, encoder)
+    rebuilt.load_state_dict(policy.state_dict())
+    torch.testing.assert_close(rebuilt.eval().features(batch), policy.features(batch))
+    with pytest.raises(ValueError, match="token_pointnet must be >= 0"):
+        MLPPolicy(encoder, token_pointnet=-1, **DIMS)
 
 
 def test_the_policy_owns_its_normalisers_fits_them_once_and_records_its_data(small_store_dir):

@@ -79,6 +79,8 @@ def test_results_table_pools_the_fits_of_each_cell(tmp_path):
     ({"RESULTS_ROWS": "pointnet+fast"}, "RESULTS_ROWS: unknown modifier '+fast'"),
     ({"RESULTS_SEEDS": "0,x"}, "'x' is not a non-negative integer"),
     ({"RESULTS_EVAL_SEEDS": "1,3"}, "RESULTS_EVAL_SEEDS: seed 3 chose stage-2 settings"),
+    ({"RESULTS_EPISODES": "0"}, "RESULTS_EPISODES: '0' is not a positive integer"),
+    ({"DATA_DIR": "runs/data/paper13", "RESULTS_EPISODES": "50"}, "RESULTS_EPISODES: runs/data/paper13 holds the stage-1"),
 ])
 def test_results_script_refuses_bad_values_before_any_work(env, phrase, tmp_path):
     """scripts/results_single_task.sh checks its settings before collecting or fitting anything."""

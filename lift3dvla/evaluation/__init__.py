@@ -9,7 +9,7 @@ import importlib
 
 _HOMES = {
     "EpisodeResult": "episodes", "evaluation_seeds": "episodes", "run_episode": "episodes",
-    "load_encoder": "loading", "load_policy": "loading",
+    "load_encoder": "loading", "load_policy": "loading", "run_checkpoint": "loading",
     "evaluate": "rollouts", "summarize": "rollouts",
     "wilson_interval": "intervals",
 }

@@ -28,6 +28,12 @@ def read_policy_checkpoint(path: str | Path) -> dict:
     return checkpoint
 
 
+def run_checkpoint(path: str | Path) -> Path:
+    """A run directory's last checkpoint (``<run>/checkpoints/last.ckpt``), or ``path`` itself if it is a file."""
+    path = Path(path)
+    return path / "checkpoints" / "last.ckpt" if path.is_dir() else path
+
+
 def load_policy(path: str | Path, map_location: str = "cpu") -> Policy:
     """The policy (``lift3dvla.policies``) in eval mode, with its normalisers, from ``path``.
 

@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lift3dvla.models.pointnet import shared_mlp
+
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared error over the valid steps of action chunks: pred, target (B, H, A), mask (B, H)
@@ -59,16 +61,43 @@ class TokenKeypoints(nn.Module):
     sinusoidal embeddings it need not (docs/results.md, "Stage 2: where the block is"). The temperature
     learns (robomimic's ``learnable_temperature``) from ``temperature``: at 1, the scores of LayerNorm-scale
     tokens spread the softmax over all tokens and every keypoint starts at their centroid.
+
+    ``with_features``: each keypoint also carries its softmax's mean token, (B, (3 + D) K): attention
+    pooling with ``num_keypoints`` learned queries whose values are the tokens and their positions. The
+    head then reads what sits at each keypoint beside where it is, and the scores learn from both.
     """
 
-    def __init__(self, embed_dim: int, num_keypoints: int, temperature: float = 1.0) -> None:
+    def __init__(self, embed_dim: int, num_keypoints: int, temperature: float = 1.0, with_features: bool = False) -> None:
         super().__init__()
         if num_keypoints < 1 or not temperature > 0:
             raise ValueError(f"num_keypoints must be >= 1 and temperature > 0, got {num_keypoints} and {temperature}")
         self.score = nn.Linear(embed_dim, num_keypoints)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
-        self.num_keypoints = num_keypoints
+        self.num_keypoints, self.with_features = num_keypoints, with_features
+        self.out_dim = num_keypoints * (3 + embed_dim if with_features else 3)
 
     def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         weights = torch.softmax(self.score(tokens).float() / self.log_temperature.exp(), dim=1)  # B T K
-        return torch.einsum("btk,btc->bkc", weights, positions.float()).flatten(1)
+        values = torch.cat([positions.float(), tokens.float()], dim=-1) if self.with_features else positions.float()
+        return torch.einsum("btk,btc->bkc", weights, values).flatten(1)
+
+
+class TokenPointNet(nn.Module):
+    """PointNet's readout over a set of tokens: a shared MLP of each token and its position, then the
+    max over the tokens. tokens (B, T, D), positions (B, T, 3) -> (B, width).
+
+    A channel can be "the x of the tokens that look like the block" (the MLP's product of what a token
+    is and where it is), which mean or max pooling of the tokens cannot form and PointNet's own
+    features do: the lifted tokens single out the block to ~1.3 cm (a soft-argmax fitted to it) where
+    their pooled feature misses it by ~4 cm (docs/results.md, "Stage 2: reading the tokens by position").
+    """
+
+    def __init__(self, embed_dim: int, width: int = 256, depth: int = 2) -> None:
+        super().__init__()
+        if width < 1 or depth < 1:
+            raise ValueError(f"TokenPointNet needs width >= 1 and depth >= 1, got {width} and {depth}")
+        self.mlp = shared_mlp(embed_dim + 3, (width,) * depth)
+        self.width = width
+
+    def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([tokens.float(), positions.float()], dim=-1)).amax(1)

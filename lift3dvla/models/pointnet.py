@@ -9,6 +9,15 @@ from lift3dvla.models.encoder import DEFAULT_WORKSPACE, EncoderOutput
 from lift3dvla.models.workspace import WorkspaceNormalization
 
 
+def shared_mlp(in_dim: int, hidden_dims: tuple[int, ...]) -> nn.Sequential:
+    """PointNet's shared MLP: Linear, LayerNorm, ReLU per layer, applied to each element of a set alike."""
+    layers: list[nn.Module] = []
+    for hidden in hidden_dims:
+        layers += [nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(inplace=True)]
+        in_dim = hidden
+    return nn.Sequential(*layers)
+
+
 class PointNetEncoder(nn.Module):
     """Shared per-point MLP with max-pooling over the cloud (as 3D Diffusion Policy's DP3 encoder:
     LayerNorm between layers, a normalised projection at the end).
@@ -27,13 +36,8 @@ class PointNetEncoder(nn.Module):
     ) -> None:
         super().__init__()
         self.config = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
-        layers: list[nn.Module] = []
-        width = 3
-        for hidden in hidden_dims:
-            layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.ReLU(inplace=True)]
-            width = hidden
-        self.point_mlp = nn.Sequential(*layers)
-        self.proj = nn.Sequential(nn.Linear(width, embed_dim), nn.LayerNorm(embed_dim))
+        self.point_mlp = shared_mlp(3, hidden_dims)
+        self.proj = nn.Sequential(nn.Linear(hidden_dims[-1], embed_dim), nn.LayerNorm(embed_dim))
         self.embed_dim = embed_dim
         self.workspace = WorkspaceNormalization(workspace_min, workspace_max)
 

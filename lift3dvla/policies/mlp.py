@@ -7,8 +7,8 @@ from typing import Literal
 
 import torch
 
-from lift3dvla.models.encoder import POOLINGS, LiftedPointEncoder, Pooling, pooled_dim
-from lift3dvla.models.heads import MLPActionHead, TokenKeypoints, masked_mse
+from lift3dvla.models.encoder import POOLINGS, EncoderOutput, LiftedPointEncoder, Pooling, pooled_dim
+from lift3dvla.models.heads import MLPActionHead, TokenKeypoints, TokenPointNet, masked_mse
 from lift3dvla.models.pointnet import PointNetEncoder
 from lift3dvla.policies.base import Policy
 
@@ -35,6 +35,11 @@ class MLPPolicy(Policy):
             pooled feature the keypoints stay at the tokens' centroid (docs/results.md, "Stage 2: reading
             the tokens by position").
         keypoint_temperature: the keypoints' softmax temperature at the start (it learns; ``TokenKeypoints``).
+        keypoint_features: each keypoint also carries the mean token under its softmax (``TokenKeypoints``'s
+            ``with_features``): with pooling "none", attention pooling over the tokens that keeps their positions.
+        token_pointnet: also give the head a PointNet over the encoder's tokens and their positions, this
+            wide (``TokenPointNet``: a shared MLP, then the max over tokens); 0 (the paper's): none. Not in the
+            paper: PointNet's readout, which localises the block from its per-point features, over the lifted tokens.
         hidden_dim, num_layers: the MLP head (paper: 3 x 256).
     """
 
@@ -51,6 +56,8 @@ class MLPPolicy(Policy):
         num_layers: int = 3,
         keypoints: int = 0,
         keypoint_temperature: float = 1.0,
+        keypoint_features: bool = False,
+        token_pointnet: int = 0,
         env: dict | None = None,
         trained_tasks: list[str] | None = None,
     ) -> None:
@@ -60,15 +67,21 @@ class MLPPolicy(Policy):
             raise ValueError(f"pooling must be one of {', '.join(POOLINGS)}, got {pooling!r}")
         if observation == "rgb" and not isinstance(encoder, LiftedPointEncoder):
             raise ValueError("observation='rgb' needs a LiftedPointEncoder (its ViT encodes the images)")
-        if keypoints < 0 or (keypoints and observation == "rgb"):
-            raise ValueError(f"keypoints must be >= 0, and 0 for observation 'rgb' (image patches have no 3D position), got {keypoints}")
-        if pooling == "none" and not keypoints:
-            raise ValueError("pooling 'none' leaves the head only the state: give it keypoints (> 0) or another pooling")
+        for name, value in (("keypoints", keypoints), ("token_pointnet", token_pointnet)):
+            if value < 0 or (value and observation == "rgb"):
+                raise ValueError(f"{name} must be >= 0, and 0 for observation 'rgb' (image patches have no 3D position), got {value}")
+        if keypoint_features and not keypoints:
+            raise ValueError("keypoint_features needs keypoints (> 0): it is what each keypoint carries")
+        if pooling == "none" and not (keypoints or token_pointnet):
+            raise ValueError("pooling 'none' leaves the head only the state: give it keypoints or token_pointnet (> 0), or another pooling")
         super().__init__(encoder, state_dim, action_dim, horizon, execute_steps, env, trained_tasks)
         self.observation, self.pooling = observation, pooling
         self.hidden_dim, self.num_layers, self.keypoint_temperature = hidden_dim, num_layers, keypoint_temperature
-        self.keypoints = TokenKeypoints(encoder.embed_dim, keypoints, keypoint_temperature) if keypoints else None
-        feature_dim = pooled_dim(encoder.embed_dim, pooling) + 3 * keypoints
+        self.keypoints = (TokenKeypoints(encoder.embed_dim, keypoints, keypoint_temperature, keypoint_features)
+                          if keypoints else None)
+        self.token_pointnet = TokenPointNet(encoder.embed_dim, token_pointnet) if token_pointnet else None
+        feature_dim = (pooled_dim(encoder.embed_dim, pooling) + (self.keypoints.out_dim if keypoints else 0)
+                       + token_pointnet)
         self.head = MLPActionHead(feature_dim + state_dim, action_dim, horizon, hidden_dim, num_layers)
         self.reset()
 
@@ -77,21 +90,28 @@ class MLPPolicy(Policy):
         return {**super().config, "observation": self.observation, "pooling": self.pooling,
                 "hidden_dim": self.hidden_dim, "num_layers": self.num_layers,
                 "keypoints": 0 if self.keypoints is None else self.keypoints.num_keypoints,
-                "keypoint_temperature": self.keypoint_temperature}
+                "keypoint_temperature": self.keypoint_temperature,
+                "keypoint_features": self.keypoints is not None and self.keypoints.with_features,
+                "token_pointnet": 0 if self.token_pointnet is None else self.token_pointnet.width}
 
     def needs_images(self) -> bool:
         return self.observation == "rgb"
 
-    def features(self, batch: dict) -> torch.Tensor:
-        """(B, F + S): the pooled observation feature (and the keypoints, if any) and the normalised state."""
+    def encode(self, batch: dict) -> EncoderOutput:
+        """The encoder's output for the batch's observations."""
         if self.observation == "rgb":
-            out = self.encoder.forward_image(self.encoder.normalize_images(batch["rgb"]))
-        else:
-            out = self.encoder(batch["point_cloud"].float(), batch["camera_to_world"].float())
-        observed = [out.pool(self.pooling)]
-        if self.keypoints is not None:
-            observed.append(self.keypoints(out.tokens, out.positions))
-        return torch.cat([*observed, self.state_normalizer(batch["state"].float())], dim=-1)
+            return self.encoder.forward_image(self.encoder.normalize_images(batch["rgb"]))
+        return self.encoder(batch["point_cloud"].float(), batch["camera_to_world"].float())
+
+    def observed(self, out: EncoderOutput) -> torch.Tensor:
+        """(B, F): what the head reads of the encoder's output: the pooled feature, then the keypoints and the
+        token PointNet, if any."""
+        readouts = [readout(out.tokens, out.positions) for readout in (self.keypoints, self.token_pointnet) if readout is not None]
+        return torch.cat([out.pool(self.pooling), *readouts], dim=-1) if readouts else out.pool(self.pooling)
+
+    def features(self, batch: dict) -> torch.Tensor:
+        """(B, F + S): the observed feature and the normalised state."""
+        return torch.cat([self.observed(self.encode(batch)), self.state_normalizer(batch["state"].float())], dim=-1)
 
     def predict_action_chunk(self, batch: dict) -> torch.Tensor:
         """(B, H, A) actions in the environment's units."""

@@ -96,8 +96,8 @@ class SingleTaskPolicy(DemonstrationPolicy):
         encoder: used when ``encoder_path`` is None: a fresh LiftedPointEncoder (the no-pretraining
             ablation; set its ``trainable``), a PointNetEncoder (the paper's PointNet row; the default),
             or the lifted encoder's image path with ``observation: rgb`` (the RGB baseline).
-        observation, pooling, horizon, execute_steps, hidden_dim, num_layers, keypoints, keypoint_temperature:
-            see ``MLPPolicy``.
+        observation, pooling, horizon, execute_steps, hidden_dim, num_layers, keypoints, keypoint_temperature,
+        keypoint_features, token_pointnet: see ``MLPPolicy``.
         lr: Adam's learning rate (paper: 1e-3). lr_schedule: "constant" (the paper's, for 100 epochs with
             the best of 20 rollout evaluations kept) or "cosine" (decayed to 0 over the fit, stepped every
             batch: the last epoch's weights stop moving, so a fit scored from its last checkpoint is not
@@ -133,6 +133,8 @@ class SingleTaskPolicy(DemonstrationPolicy):
         absolute_points: bool = False,
         keypoints: int = 0,
         keypoint_temperature: float = 1.0,
+        keypoint_features: bool = False,
+        token_pointnet: int = 0,
     ) -> None:
         super().__init__()
         if lr_schedule not in get_args(LrSchedule):
@@ -150,7 +152,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
             raise ValueError("observation='rgb' needs `encoder`: a LiftedPointEncoder with image_path=True")
         encoder = encoder if encoder is not None else PointNetEncoder()
         self.policy = MLPPolicy(encoder, state_dim, action_dim, observation, pooling, horizon, execute_steps, hidden_dim, num_layers,
-                                keypoints, keypoint_temperature)
+                                keypoints, keypoint_temperature, keypoint_features, token_pointnet)
         self.lr, self.lr_schedule, self.encoder_lr_scale = lr, lr_schedule, encoder_lr_scale
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict:

@@ -179,8 +179,10 @@ def main() -> None:
     far = nearest > args.split
     print(f"\nobjects farther than {args.split} m from every demonstration's: {far.sum()} of {len(far)} episodes")
     for n in names:
+        correlation = (f"{np.corrcoef(rates[n], nearest)[0, 1]:+.2f}" if rates[n].std() > 0
+                       else "none (the same rate in every episode)")
         print(f"- {n}: near the object in {rates[n][~far].mean():.0%} of the rest, {rates[n][far].mean():.0%} of those; "
-              f"correlation of the rate with the distance {np.corrcoef(rates[n], nearest)[0, 1]:+.2f}")
+              f"correlation of the rate with the distance {correlation}")
     if args.features:
         from lift3dvla.evaluation import load_policy, run_checkpoint
 

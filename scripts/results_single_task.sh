@@ -63,7 +63,7 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
     lora-encoder|lora-mean|lora-mean_max|lift3d-mean_max|all-mean|all-mean_max|all-none)
       args=(--model.init_args.encoder_path "$ENCODER" --model.init_args.encoder_trainable "${base%%-*}" --model.init_args.pooling "${base#*-}")
       needs_encoder=1 ;;
-    scratch-all-mean_max|scratch-all-g256-mean_max|scratch-lora-mean_max|scratch-all-o10-mean_max)
+    scratch-all-mean_max|scratch-all-none|scratch-all-g256-mean_max|scratch-lora-mean_max|scratch-all-o10-mean_max)
       trainable_set=${base#scratch-}; trainable_set=${trainable_set%%-*}; pooling=${base##*-}
       if [[ $base == *-g256-* ]]; then
         fresh "$trainable_set" --model.init_args.encoder.init_args.num_groups 256 --model.init_args.encoder.init_args.group_size 16
@@ -73,7 +73,7 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
         fresh "$trainable_set"
       fi
       args+=(--model.init_args.pooling "$pooling") ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +tpn<width>)" >&2; exit 2 ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-none, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +tpn<width>)" >&2; exit 2 ;;
   esac
   for modifier in ${modifiers//+/ }; do
     case $modifier in

@@ -106,10 +106,10 @@ def keypoint_probe_errors(train: tuple[torch.Tensor, torch.Tensor], train_y: np.
         return (keypoint(*test)[:, :2] - torch.from_numpy(test_y).float()).norm(dim=1).numpy()
 
 
-def nearest_keypoint(policy, encoded: tuple[torch.Tensor, torch.Tensor], objects: np.ndarray) -> str:
-    """Where a policy's own keypoints lie on frames ``encoded`` (tokens and positions: ``encoded``): the one nearest
-    ``objects`` (E, 3) on average."""
-    tokens, positions = encoded
+def nearest_keypoint(policy, frame_tokens: tuple[torch.Tensor, torch.Tensor], objects: np.ndarray) -> str:
+    """Where a policy's own keypoints lie on frames of ``frame_tokens`` (their tokens and positions, from
+    ``encoded``): the one nearest ``objects`` (E, 3) on average."""
+    tokens, positions = frame_tokens
     with torch.no_grad():
         # world frame, as the positions; each keypoint's position first, then (keypoint_features) its mean token
         keypoints = policy.keypoints(tokens, positions).view(len(tokens), policy.keypoints.num_keypoints, -1)[..., :3].numpy()
@@ -187,7 +187,7 @@ def main() -> None:
         from lift3dvla.evaluation import load_policy, run_checkpoint
 
         torch.set_num_threads(1)
-        frames = [{"point_cloud": store.read("point_cloud", t), "state": store.read("state", t), "camera_to_world": pose} for _, t in demo_frames]
+        frames = [{"point_cloud": store.read("point_cloud", t), "camera_to_world": pose} for _, t in demo_frames]
         positions = np.array([store.read("env_state", t)[OBJECT][:2] for _, t in demo_frames])
         episode_of = np.array([e for e, _ in demo_frames])
         notes = []

@@ -90,6 +90,8 @@ class TokenPointNet(nn.Module):
     is and where it is), which mean or max pooling of the tokens cannot form and PointNet's own
     features do: the lifted tokens single out the block to ~1.3 cm (a soft-argmax fitted to it) where
     their pooled feature misses it by ~4 cm (docs/results.md, "Stage 2: reading the tokens by position").
+    Trained from the action loss on shelf-place's 18 demonstrations it does not: ~3.7 cm (docs/results.md,
+    "Stage 2: more demonstrations, and readouts that must use positions").
     """
 
     def __init__(self, embed_dim: int, width: int = 256, depth: int = 2) -> None:

@@ -37,6 +37,8 @@ class MLPPolicy(Policy):
         keypoint_temperature: the keypoints' softmax temperature at the start (it learns; ``TokenKeypoints``).
         keypoint_features: each keypoint also carries the mean token under its softmax (``TokenKeypoints``'s
             ``with_features``): with pooling "none", attention pooling over the tokens that keeps their positions.
+            Measured on shelf-place: in two fits of three one keypoint locks onto the block, in the third none
+            does (docs/results.md, "Stage 2: more demonstrations, and readouts that must use positions").
         token_pointnet: also give the head a PointNet over the encoder's tokens and their positions, this
             wide (``TokenPointNet``: a shared MLP, then the max over tokens); 0 (the paper's): none. Not in the
             paper: PointNet's readout, which localises the block from its per-point features, over the lifted tokens.

@@ -174,18 +174,21 @@ class LiftedPointEncoder(nn.Module):
             self.centre_embed = nn.Linear(3, self.embed_dim)
             nn.init.zeros_(self.centre_embed.weight)
             nn.init.zeros_(self.centre_embed.bias)
-            self._architecture["centre_embedding"] = True
-            if hasattr(self, "trainable"):
-                self.set_trainable(self.trainable)
+            self._record_addition("centre_embedding")
 
     def add_absolute_points(self) -> None:
         """The tokenizer's inputs for the points' coordinates (``absolute_points``), zero-initialised: the
         encoder computes what it computed before until they learn, with the tokenizer."""
         if self.tokenizer.embed.absolute is None:
             self.tokenizer.embed.add_absolute_inputs()
-            self._architecture["absolute_points"] = True
-            if hasattr(self, "trainable"):
-                self.set_trainable(self.trainable)
+            self._record_addition("absolute_points")
+
+    def _record_addition(self, name: str) -> None:
+        """After adding the parameters of option ``name``: the architecture records it, and the trainable
+        set, once declared, covers the new parameters too."""
+        self._architecture[name] = True
+        if hasattr(self, "trainable"):
+            self.set_trainable(self.trainable)
 
     @property
     def num_prefix_tokens(self) -> int:

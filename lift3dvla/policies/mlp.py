@@ -109,7 +109,7 @@ class MLPPolicy(Policy):
         """(B, F): what the head reads of the encoder's output: the pooled feature, then the keypoints and the
         token PointNet, if any."""
         readouts = [readout(out.tokens, out.positions) for readout in (self.keypoints, self.token_pointnet) if readout is not None]
-        return torch.cat([out.pool(self.pooling), *readouts], dim=-1) if readouts else out.pool(self.pooling)
+        return torch.cat([out.pool(self.pooling), *readouts], dim=-1)
 
     def features(self, batch: dict) -> torch.Tensor:
         """(B, F + S): the observed feature and the normalised state."""

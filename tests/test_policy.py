@@ -296,6 +296,30 @@ def test_keypoints_are_soft_argmaxes_of_the_token_positions():
         MLPPolicy(LiftedPointEncoder(depth=1, image_path=True), observation="rgb", keypoints=2, **DIMS)
 
 
+def test_zero_initialised_keypoints_start_on_every_token_and_part_at_the_first_step():
+    """With ``keypoint_zero_init`` every keypoint starts at the tokens' centroid and mean token, at any
+    temperature; one step of the head's loss moves each off it and apart from the others (the head's
+    weights for each differ); the config rebuilds the setting, and it needs keypoints."""
+    torch.manual_seed(0)
+    encoder = LiftedPointEncoder(depth=1, num_groups=8, group_size=8)
+    policy = MLPPolicy(encoder, pooling="none", keypoints=3, keypoint_temperature=0.1, keypoint_features=True,
+                       keypoint_zero_init=True, **DIMS)
+    tokens, positions = torch.randn(4, 7, 192), torch.randn(4, 7, 3)
+    start = policy.keypoints(tokens, positions).view(4, 3, 195)
+    for k in range(3):
+        torch.testing.assert_close(start[:, k], torch.cat([positions, tokens], -1).mean(1))
+    head = torch.nn.Linear(policy.keypoints.out_dim, 1)
+    (head(policy.keypoints(tokens, positions)) - positions[:, 2, :1]).square().mean().backward()
+    torch.optim.SGD(policy.keypoints.parameters(), lr=1e-3).step()
+    moved = policy.keypoints(tokens, positions).view(4, 3, 195)
+    assert not torch.allclose(moved, start, atol=1e-4)
+    assert not torch.allclose(moved[:, 0], moved[:, 1], atol=1e-4)
+    assert MLPPolicy.from_config(policy.config, encoder).keypoints.zero_init
+    assert not MLPPolicy(encoder, pooling="none", keypoints=3, **DIMS).keypoints.zero_init
+    with pytest.raises(ValueError, match="keypoint_zero_init needs keypoints"):
+        MLPPolicy(encoder, keypoint_zero_init=True, **DIMS)
+
+
 def test_the_token_pointnet_reads_where_the_marked_token_is_which_pooling_cannot():
     """TokenPointNet is the max over tokens of one shared MLP (brute force, one token at a time), blind to
     the tokens' order and not to their positions; trained on sets where one token is marked, it learns

@@ -65,15 +65,22 @@ class TokenKeypoints(nn.Module):
     ``with_features``: each keypoint also carries its softmax's mean token, (B, (3 + D) K): attention
     pooling with ``num_keypoints`` learned queries whose values are the tokens and their positions. The
     head then reads what sits at each keypoint beside where it is, and the scores learn from both.
+
+    ``zero_init``: the scores start at zero, so every keypoint starts on all tokens equally (their centroid
+    and mean token) whatever the temperature, rather than on the few tokens a random score picks out; the
+    head's distinct weights for each keypoint break the symmetry from the first step.
     """
 
-    def __init__(self, embed_dim: int, num_keypoints: int, temperature: float = 1.0, with_features: bool = False) -> None:
+    def __init__(self, embed_dim: int, num_keypoints: int, temperature: float = 1.0, with_features: bool = False,
+                 zero_init: bool = False) -> None:
         super().__init__()
         if num_keypoints < 1 or not temperature > 0:
             raise ValueError(f"num_keypoints must be >= 1 and temperature > 0, got {num_keypoints} and {temperature}")
         self.score = nn.Linear(embed_dim, num_keypoints)
+        if zero_init:
+            nn.init.zeros_(self.score.weight), nn.init.zeros_(self.score.bias)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
-        self.num_keypoints, self.with_features = num_keypoints, with_features
+        self.num_keypoints, self.with_features, self.zero_init = num_keypoints, with_features, zero_init
         self.out_dim = num_keypoints * (3 + embed_dim if with_features else 3)
 
     def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:

@@ -50,7 +50,7 @@ _RECORDED = ("env", "trained_tasks")
 _DROPPED = (*_RECORDED, "point_dim", "num_point_tokens")
 _POLICY_FIELDS = {
     MLPPolicy: ("state_dim", "action_dim", "observation", "pooling", "horizon", "execute_steps", "hidden_dim", "num_layers",
-                "keypoints", "keypoint_temperature", "keypoint_features", "token_pointnet"),
+                "keypoints", "keypoint_temperature", "keypoint_features", "keypoint_zero_init", "token_pointnet"),
     VLAPolicy: ("state_dim", "action_dim", "llm", "action_layers", "horizon", "execute_steps", "diffusion", "image_tokens",
                 "sample_seed"),
 }

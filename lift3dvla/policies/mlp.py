@@ -39,6 +39,8 @@ class MLPPolicy(Policy):
             ``with_features``): with pooling "none", attention pooling over the tokens that keeps their positions.
             Measured on shelf-place: in two fits of three one keypoint locks onto the block, in the third none
             does (docs/results.md, "Stage 2: more demonstrations, and readouts that must use positions").
+        keypoint_zero_init: the keypoints' scores start at zero (``TokenKeypoints``'s ``zero_init``): each
+            keypoint starts on every token equally instead of on the few a random score picks out.
         token_pointnet: also give the head a PointNet over the encoder's tokens and their positions, this
             wide (``TokenPointNet``: a shared MLP, then the max over tokens); 0 (the paper's): none. Not in the
             paper: PointNet's readout, which localises the block from its per-point features, over the lifted tokens.
@@ -59,6 +61,7 @@ class MLPPolicy(Policy):
         keypoints: int = 0,
         keypoint_temperature: float = 1.0,
         keypoint_features: bool = False,
+        keypoint_zero_init: bool = False,
         token_pointnet: int = 0,
         env: dict | None = None,
         trained_tasks: list[str] | None = None,
@@ -72,14 +75,15 @@ class MLPPolicy(Policy):
         for name, value in (("keypoints", keypoints), ("token_pointnet", token_pointnet)):
             if value < 0 or (value and observation == "rgb"):
                 raise ValueError(f"{name} must be >= 0, and 0 for observation 'rgb' (image patches have no 3D position), got {value}")
-        if keypoint_features and not keypoints:
-            raise ValueError("keypoint_features needs keypoints (> 0): it is what each keypoint carries")
+        for name, on in (("keypoint_features", keypoint_features), ("keypoint_zero_init", keypoint_zero_init)):
+            if on and not keypoints:
+                raise ValueError(f"{name} needs keypoints (> 0): it sets how each keypoint works")
         if pooling == "none" and not (keypoints or token_pointnet):
             raise ValueError("pooling 'none' leaves the head only the state: give it keypoints or token_pointnet (> 0), or another pooling")
         super().__init__(encoder, state_dim, action_dim, horizon, execute_steps, env, trained_tasks)
         self.observation, self.pooling = observation, pooling
         self.hidden_dim, self.num_layers, self.keypoint_temperature = hidden_dim, num_layers, keypoint_temperature
-        self.keypoints = (TokenKeypoints(encoder.embed_dim, keypoints, keypoint_temperature, keypoint_features)
+        self.keypoints = (TokenKeypoints(encoder.embed_dim, keypoints, keypoint_temperature, keypoint_features, keypoint_zero_init)
                           if keypoints else None)
         self.token_pointnet = TokenPointNet(encoder.embed_dim, token_pointnet) if token_pointnet else None
         feature_dim = (pooled_dim(encoder.embed_dim, pooling) + (self.keypoints.out_dim if keypoints else 0)
@@ -94,6 +98,7 @@ class MLPPolicy(Policy):
                 "keypoints": 0 if self.keypoints is None else self.keypoints.num_keypoints,
                 "keypoint_temperature": self.keypoint_temperature,
                 "keypoint_features": self.keypoints is not None and self.keypoints.with_features,
+                "keypoint_zero_init": self.keypoints is not None and self.keypoints.zero_init,
                 "token_pointnet": 0 if self.token_pointnet is None else self.token_pointnet.width}
 
     def needs_images(self) -> bool:

@@ -97,7 +97,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
             ablation; set its ``trainable``), a PointNetEncoder (the paper's PointNet row; the default),
             or the lifted encoder's image path with ``observation: rgb`` (the RGB baseline).
         observation, pooling, horizon, execute_steps, hidden_dim, num_layers, keypoints, keypoint_temperature,
-        keypoint_features, token_pointnet: see ``MLPPolicy``.
+        keypoint_features, keypoint_zero_init, token_pointnet: see ``MLPPolicy``.
         lr: Adam's learning rate (paper: 1e-3). lr_schedule: "constant" (the paper's, for 100 epochs with
             the best of 20 rollout evaluations kept) or "cosine" (decayed to 0 over the fit, stepped every
             batch: the last epoch's weights stop moving, so a fit scored from its last checkpoint is not
@@ -134,6 +134,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
         keypoints: int = 0,
         keypoint_temperature: float = 1.0,
         keypoint_features: bool = False,
+        keypoint_zero_init: bool = False,
         token_pointnet: int = 0,
     ) -> None:
         super().__init__()
@@ -152,7 +153,7 @@ class SingleTaskPolicy(DemonstrationPolicy):
             raise ValueError("observation='rgb' needs `encoder`: a LiftedPointEncoder with image_path=True")
         encoder = encoder if encoder is not None else PointNetEncoder()
         self.policy = MLPPolicy(encoder, state_dim, action_dim, observation, pooling, horizon, execute_steps, hidden_dim, num_layers,
-                                keypoints, keypoint_temperature, keypoint_features, token_pointnet)
+                                keypoints, keypoint_temperature, keypoint_features, keypoint_zero_init, token_pointnet)
         self.lr, self.lr_schedule, self.encoder_lr_scale = lr, lr_schedule, encoder_lr_scale
 
     def configure_optimizers(self) -> torch.optim.Optimizer | dict:

@@ -22,7 +22,8 @@
 # +kp<count> (the head also reads <count> soft-argmax keypoints of the tokens' positions: keypoints), +kpt<temperature>
 # (their softmax's starting temperature: keypoint_temperature), +kpf (each keypoint also carries its softmax's mean
 # token: keypoint_features; with all-none, attention pooling), +kpz (their scores start at zero, every keypoint on
-# all tokens equally: keypoint_zero_init), +tpn<width> (a PointNet over the tokens and their
+# all tokens equally: keypoint_zero_init), +ep<epochs> (the fit's epochs instead of the preset's 10; the cosine
+# schedule spans them), +tpn<width> (a PointNet over the tokens and their
 # positions, that wide: token_pointnet). Pooling none (all-none): the head reads the keypoints or the token PointNet,
 # and the state, only.
 # Every other setting is the preset's. DATA_DIR with RESULTS_EPISODES: another set of demonstrations (collected
@@ -74,7 +75,7 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
         fresh "$trainable_set"
       fi
       args+=(--model.init_args.pooling "$pooling") ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-none, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +tpn<width>)" >&2; exit 2 ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-none, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +ep<epochs>, +tpn<width>)" >&2; exit 2 ;;
   esac
   for modifier in ${modifiers//+/ }; do
     case $modifier in
@@ -92,9 +93,11 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
                  args+=(--model.init_args.keypoint_temperature "${modifier#kpt}") ;;
       kpf) args+=(--model.init_args.keypoint_features true) ;;
       kpz) args+=(--model.init_args.keypoint_zero_init true) ;;
+      ep[0-9]*) [[ ${modifier#ep} =~ ^[1-9][0-9]*$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +ep takes a positive count of epochs (e.g. +ep20)" >&2; exit 2; }
+                args+=(--trainer.max_epochs "${modifier#ep}") ;;
       tpn[0-9]*) [[ ${modifier#tpn} =~ ^[1-9][0-9]*$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +tpn takes a positive width (e.g. +tpn256)" >&2; exit 2; }
                  args+=(--model.init_args.token_pointnet "${modifier#tpn}") ;;
-      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +tpn<width>)" >&2; exit 2 ;;
+      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +ep<epochs>, +tpn<width>)" >&2; exit 2 ;;
     esac
   done
 }

@@ -77,6 +77,7 @@ def test_results_table_pools_the_fits_of_each_cell(tmp_path):
     ({"RESULTS_TASKS": "hand-insert,nosuch"}, "RESULTS_TASKS: unknown task 'nosuch'"),
     ({"RESULTS_ROWS": "pointnet,lift3d-huge"}, "RESULTS_ROWS: unknown row 'lift3d-huge'"),
     ({"RESULTS_ROWS": "pointnet+fast"}, "RESULTS_ROWS: unknown modifier '+fast'"),
+    ({"RESULTS_ROWS": "pointnet+ep0"}, "'+ep0' in 'pointnet+ep0': +ep takes a positive count of epochs"),
     ({"RESULTS_SEEDS": "0,x"}, "'x' is not a non-negative integer"),
     ({"RESULTS_EVAL_SEEDS": "1,3"}, "RESULTS_EVAL_SEEDS: seed 3 chose stage-2 settings"),
     ({"RESULTS_EPISODES": "0"}, "RESULTS_EPISODES: '0' is not a positive integer"),

@@ -41,6 +41,8 @@ class MLPPolicy(Policy):
             does (docs/results.md, "Stage 2: more demonstrations, and readouts that must use positions").
         keypoint_zero_init: the keypoints' scores start at zero (``TokenKeypoints``'s ``zero_init``): each
             keypoint starts on every token equally instead of on the few a random score picks out.
+            Measured on shelf-place (one fit): no keypoint leaves the tokens' centroid, 4/50 (docs/results.md,
+            "Stage 2: three fits on 50 demonstrations, a uniform start, twenty epochs").
         token_pointnet: also give the head a PointNet over the encoder's tokens and their positions, this
             wide (``TokenPointNet``: a shared MLP, then the max over tokens); 0 (the paper's): none. Not in the
             paper: PointNet's readout, which localises the block from its per-point features, over the lifted tokens.

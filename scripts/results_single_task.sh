@@ -55,6 +55,7 @@ fresh() {  # fresh SET [extra encoder init args]: a fresh lifted encoder with tr
   args=(--model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.LiftedPointEncoder
         --model.init_args.encoder.init_args.trainable "$1" "${@:2}")
 }
+MODIFIERS='+cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +ep<epochs>, +tpn<width>'  # the row modifiers row_args takes
 row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...])
   local base=${1%%+*} modifiers=${1#"${1%%+*}"} trainable_set pooling
   case $base in
@@ -75,7 +76,7 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
         fresh "$trainable_set"
       fi
       args+=(--model.init_args.pooling "$pooling") ;;
-    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-none, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +ep<epochs>, +tpn<width>)" >&2; exit 2 ;;
+    *) echo "RESULTS_ROWS: unknown row '$1' (allowed: lift3d, lift3d-scratch, pointnet, lora-encoder, lora-mean, lora-mean_max, lift3d-mean_max, all-mean, all-mean_max, all-none, scratch-all-mean_max, scratch-all-none, scratch-all-g256-mean_max, scratch-lora-mean_max, scratch-all-o10-mean_max; each may end in $MODIFIERS)" >&2; exit 2 ;;
   esac
   for modifier in ${modifiers//+/ }; do
     case $modifier in
@@ -97,7 +98,7 @@ row_args() {  # sets `args`: the fit arguments of row $1 (<base>[+<modifier>...]
                 args+=(--trainer.max_epochs "${modifier#ep}") ;;
       tpn[0-9]*) [[ ${modifier#tpn} =~ ^[1-9][0-9]*$ ]] || { echo "RESULTS_ROWS: '+$modifier' in '$1': +tpn takes a positive width (e.g. +tpn256)" >&2; exit 2; }
                  args+=(--model.init_args.token_pointnet "${modifier#tpn}") ;;
-      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: +cosine, +constant, +ema, +aug, +shuffle, +centre, +abs, +elr<scale>, +kp<count>, +kpt<temperature>, +kpf, +kpz, +ep<epochs>, +tpn<width>)" >&2; exit 2 ;;
+      *) echo "RESULTS_ROWS: unknown modifier '+$modifier' in '$1' (allowed: $MODIFIERS)" >&2; exit 2 ;;
     esac
   done
 }

@@ -78,7 +78,8 @@ class TokenKeypoints(nn.Module):
             raise ValueError(f"num_keypoints must be >= 1 and temperature > 0, got {num_keypoints} and {temperature}")
         self.score = nn.Linear(embed_dim, num_keypoints)
         if zero_init:
-            nn.init.zeros_(self.score.weight), nn.init.zeros_(self.score.bias)
+            nn.init.zeros_(self.score.weight)
+            nn.init.zeros_(self.score.bias)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
         self.num_keypoints, self.with_features, self.zero_init = num_keypoints, with_features, zero_init
         self.out_dim = num_keypoints * (3 + embed_dim if with_features else 3)

@@ -179,9 +179,21 @@ def test_depth_crop_equals_cropping_every_lifted_pixel(reach_env):
         frame = reach_env.camera.render(data, rgb=False)
         everything = torch.from_numpy(frame.points)
         inside = crop_mask(everything, *box)
-        points, pixels = DepthCrop(*box)(frame.depth, *reach_env.camera.world_rays(frame.camera_to_world))
+        rays, origin = reach_env.camera.world_rays(frame.camera_to_world)
+        crop = DepthCrop(*box)
+        points, pixels = crop(frame.depth, rays, origin)
         np.testing.assert_array_equal(pixels, np.flatnonzero(inside.numpy()))
         np.testing.assert_allclose(points, everything[inside].numpy(), atol=1e-6)
+        # The same float32 arithmetic as lifting with numpy, so stores stay bit-identical.
+        np.testing.assert_array_equal(points, frame.depth.reshape(-1)[pixels, None] * rays[pixels] + origin)
+        # No reading (0 or NaN) is never lifted, even where it would fall in the box.
+        holes = frame.depth.copy().reshape(-1)
+        holes[pixels[::2]] = 0.0
+        holes[pixels[1::4]] = np.nan
+        _, kept = crop(holes.reshape(frame.depth.shape), rays, origin)
+        np.testing.assert_array_equal(kept, pixels[3::4])
+    with pytest.raises(ValueError, match="pixels"):
+        crop(frame.depth[:-1], rays, origin)
 
 
 def test_fast_fps_picks_the_same_sequence_as_geometry_fps(reach_env):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 
@@ -98,9 +99,10 @@ class DepthCrop:
 
     A pixel's point is origin + d * ray (its ray scaled to unit depth), and a box is convex, so the
     point is inside exactly when d lies in that ray's entry-exit interval (the slab method), computed
-    once per camera pose. The interval is widened by 0.1 mm and the survivors checked with
-    ``crop_mask``, so the result equals cropping every lifted pixel, at a fraction of the cost
-    (a 224 x 224 image is 50 k pixels; a few thousand are in the box).
+    once per camera pose. The interval is widened by 0.1 mm and the survivors checked against the box
+    as ``crop_mask`` does, so the result equals cropping every lifted pixel, at a fraction of the cost
+    (a 224 x 224 image is 50 k pixels; a few thousand are in the box), in one compiled loop (float32,
+    as both renders and imports give depth).
     """
 
     def __init__(self, crop_min, crop_max) -> None:
@@ -123,13 +125,35 @@ class DepthCrop:
         """depth: (H, W); rays: (H*W, 3) world offsets at unit depth; origin: (3,) -> points in the box
         (M, 3) float32 and their pixel indices (M,) in row-major order."""
         near, far = self._intervals(rays, origin)
-        d = depth.reshape(-1)
+        d = np.ascontiguousarray(depth, dtype=np.float32).reshape(-1)
+        if d.shape[0] != near.shape[0]:
+            raise ValueError(f"depth has {d.shape[0]} pixels but the rays {near.shape[0]}")
+        return _lift_in_box(d, near, far, np.ascontiguousarray(rays, dtype=np.float32), np.asarray(origin, dtype=np.float32),
+                            np.float32(self.crop_min), np.float32(self.crop_max))
+
+
+@numba.njit(cache=True)
+def _lift_in_box(depth, near, far, rays, origin, lo, hi):
+    """``DepthCrop.__call__``'s loop: each pixel whose depth is in its ray's interval lifted to
+    origin + d * ray (float32, as numpy computes it) and kept when ``crop_mask`` would keep it."""
+    points = np.empty((depth.shape[0], 3), np.float32)
+    pixels = np.empty(depth.shape[0], np.int64)
+    count = 0
+    for i in range(depth.shape[0]):
+        d = depth[i]
         # A depth <= 0 is no reading (real sensors write 0; NaN fails every comparison): never lifted,
         # also where the camera sits inside the box and the ray's interval starts below 0.
-        pixels = np.flatnonzero((d >= near) & (d <= far) & (d > 0))
-        points = d[pixels, None] * rays[pixels] + origin
-        exact = crop_mask(torch.from_numpy(points), self.crop_min, self.crop_max).numpy()
-        return points[exact], pixels[exact]
+        if not (d >= near[i] and d <= far[i] and d > 0):
+            continue
+        inside = True
+        for axis in range(3):
+            value = d * rays[i, axis] + origin[axis]
+            points[count, axis] = value
+            inside = inside and lo[axis] <= value <= hi[axis]
+        if inside:
+            pixels[count] = i
+            count += 1
+    return points[:count].copy(), pixels[:count].copy()
 
 
 def fuse_views(views: list[DepthView], crops: list[DepthCrop], num_points: int, colors: bool = False) -> CloudSample:

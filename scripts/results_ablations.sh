@@ -9,6 +9,10 @@
 #      CONFIRM_TASK collected with RGB into runs/data/confirm-rgb (the components' RGB baseline needs
 #      images; the paper13 stores have none), the same seeds as paper13's;
 #   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with the table's stage-1 encoder.
+# The studies live in runs/sweeps/optuna.db; a snapshot of it, $RESULTS_OUT/optuna.db (SQLite's online backup,
+# taken after each study and whenever `SNAPSHOT_ONLY=1 bash scripts/results_ablations.sh` runs beside a sweep),
+# is committed with the CSVs, and a machine without runs/sweeps/optuna.db starts from it: finished trials are
+# kept across machines, a trial cut off goes stale and runs again.
 # After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv (commit them as they grow); at the end
 # notebooks/ablations.ipynb runs headless and writes its PNGs (each study beside the paper's numbers) to
 # $FIGURES_OUT (default docs/results/figures), which docs/results.md links.
@@ -32,13 +36,34 @@ QUIET=(--set pretrain.trainer.enable_progress_bar=false)
 RGB_DATA=runs/data/confirm-rgb
 FINETUNE=(--set finetune.data.init_args.data_dir="$RGB_DATA" --set finetune.data.init_args.tasks="$TASK"
           --set finetune.trainer.enable_progress_bar=false)
+STORAGE_FILE=runs/sweeps/optuna.db
+SNAPSHOT=$OUT/optuna.db
 log() { echo "== $(date +%H:%M:%S) $*"; }
+snapshot() {  # the storage as it is now into $SNAPSHOT (consistent while a sweep writes), unless a dry run
+  [ -n "${DRY_RUN:-}" ] || [ ! -f "$STORAGE_FILE" ] && return
+  mkdir -p "$OUT"
+  "$PYTHON" -c 'import sqlite3, sys
+source, target = sqlite3.connect(sys.argv[1]), sqlite3.connect(sys.argv[2])
+source.backup(target)
+target.execute("VACUUM")
+target.close()
+source.close()' "$STORAGE_FILE" "$SNAPSHOT"
+}
 report() {  # report STUDY: its CSV, unless this is a dry run
   [ -n "${DRY_RUN:-}" ] && return
   mkdir -p "$OUT"
   "${REPORT[@]}" "$1" --out "$OUT/$1.csv"
+  snapshot
 }
 mkdir -p runs/sweeps
+if [ -n "${SNAPSHOT_ONLY:-}" ]; then
+  snapshot
+  exit 0
+fi
+if [ ! -f "$STORAGE_FILE" ] && [ -f "$SNAPSHOT" ]; then
+  log "no $STORAGE_FILE: starting from the committed snapshot $SNAPSHOT"
+  cp "$SNAPSHOT" "$STORAGE_FILE"
+fi
 
 if [[ ,$LEVELS, == *,confirmation,* ]]; then
   log "collect 20 $TASK demonstrations with RGB into $RGB_DATA (done: nothing to do)"

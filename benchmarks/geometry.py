@@ -52,7 +52,7 @@ def main() -> None:
 
     def tokenizer_step() -> None:  # the tokenizer's part of that step: the group embedding
         model.zero_grad(set_to_none=True)
-        encoder.tokenizer.embed(frames.neighborhoods).square().mean().backward()
+        encoder.tokenizer.embed(frames.neighborhoods, frames.centers).square().mean().backward()
 
     # Chamfer over the masked groups of the batch, with a prediction that needs gradients.
     num_masked = round(args.mask_ratio * groups)

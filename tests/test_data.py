@@ -78,7 +78,32 @@ def test_items_read_only_their_frame(small_store, monkeypatch):
     original = DemoStore.read
     monkeypatch.setattr(DemoStore, "read", lambda self, name, frames: calls.append((name, frames)) or original(self, name, frames))
     data[3]
-    assert calls == [("point_cloud", small_store.episode_slice(1).start + 3)]
+    assert [(name, np.asarray(frames).tolist()) for name, frames in calls] == [("point_cloud", [small_store.episode_slice(1).start + 3])]
+
+
+def test_chunk_cache_reads_each_chunk_once_and_keeps_to_its_size(small_store, monkeypatch):
+    per_chunk = small_store.array("point_cloud").chunks[0]
+    chunk_bytes = per_chunk * 64 * 3 * 4
+    clouds = small_store.read("point_cloud", slice(None))
+    calls = []
+    original = DemoStore.read
+    monkeypatch.setattr(DemoStore, "read", lambda self, name, frames: calls.append(frames) or original(self, name, frames))
+    data = GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=3, read_cache_mb=100 * chunk_bytes / 2**20)
+    for index in range(len(data)):  # every item as the store holds it
+        item = data[index]
+        t = int(data.frames[index])
+        np.testing.assert_array_equal(item["point_cloud"].numpy(), clouds[t])
+        np.testing.assert_array_equal(item["next_point_cloud"].numpy(), clouds[t + 3])
+    assert len(calls) == len(set(map(str, calls))) == -(-small_store.num_frames // per_chunk)  # each chunk once
+    # Room for two chunks: the least recently used one goes, the size stays within the bound.
+    small = GeometryPairDataset([small_store], [[0, 1, 2]], frame_gap=1, read_cache_mb=2.5 * chunk_bytes / 2**20)
+    calls.clear()
+    for t in (0, per_chunk, 2 * per_chunk, 0):
+        small[int(np.flatnonzero(small.frames == t)[0])]
+    chunks = [(c.start // per_chunk) for c in calls]
+    assert chunks == [0, 1, 2, 0] and small.cache.bytes <= 2.5 * chunk_bytes  # chunk 0 read again after two others
+    with pytest.raises(ValueError, match="read_cache_mb must be >= 0"):
+        GeometryDataModule(str(small_store.path.parent), "reach", read_cache_mb=-1)
 
 
 def test_rgb_items(rgb_store, small_store):

@@ -66,7 +66,11 @@ def env_settings(store_attrs: dict) -> dict:
 
 
 class _DemoDataModule(LightningDataModule):
-    """Opening, checking and splitting the stores; the loaders. Subclasses build the datasets."""
+    """Opening, checking and splitting the stores; the loaders. Subclasses build the datasets.
+
+    ``read_cache_mb``: decoded store chunks each dataset keeps per loader process
+    (``lift3dvla.data.datasets.ChunkCache``; 0: none), so a chunk shared by neighbouring frames is read
+    once instead of once per item."""
 
     def __init__(
         self,
@@ -79,16 +83,20 @@ class _DemoDataModule(LightningDataModule):
         max_episodes: int | None = None,
         num_points: int = 1024,
         action_dim: int | None = None,
+        read_cache_mb: float = 512,
     ) -> None:
         super().__init__()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if read_cache_mb < 0:
+            raise ValueError(f"read_cache_mb must be >= 0 (0: no cache), got {read_cache_mb}")
         if max_episodes is not None and max_episodes < 1:
             raise ValueError(f"max_episodes must be >= 1 or None, got {max_episodes}")
         self.data_dir, self.tasks = data_dir, resolve_store_tasks(tasks, data_dir)
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.val_episodes, self.max_episodes = val_episodes, max_episodes
         self.num_points, self.expected_action_dim = num_points, action_dim
+        self.read_cache_mb = read_cache_mb
         split_episodes(2, val_episodes, seed, "check")  # reject a bad fraction now, not at setup
         self.stores: list[DemoStore] = []
         self.train_dataset: Dataset | None = None
@@ -158,8 +166,10 @@ class GeometryDataModule(_DemoDataModule):
         max_episodes: int | None = None,
         frame_gap: int = 8,
         num_points: int = 1024,
+        read_cache_mb: float = 512,
     ) -> None:
-        super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points)
+        super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points,
+                         read_cache_mb=read_cache_mb)
         self.frame_gap = frame_gap
         # Set by the model before the loaders are built (GC-MAE: its FrameGrouping): a callable
         # (point_cloud, next_point_cloud) -> grouped frames, run on each collated batch in the
@@ -170,8 +180,8 @@ class GeometryDataModule(_DemoDataModule):
         if self.train_dataset is not None:
             return
         train, val = self._open_stores()
-        self.train_dataset = GeometryPairDataset(self.stores, train, self.frame_gap)
-        self.val_dataset = GeometryPairDataset(self.stores, val, self.frame_gap) if any(val) else []
+        self.train_dataset = GeometryPairDataset(self.stores, train, self.frame_gap, self.read_cache_mb)
+        self.val_dataset = GeometryPairDataset(self.stores, val, self.frame_gap, self.read_cache_mb) if any(val) else []
 
     def _collate(self) -> Callable[[list], Any] | None:
         return None if self.grouping is None else partial(_collate_and_group, self.grouping)
@@ -217,8 +227,10 @@ class ActionChunkDataModule(_DemoDataModule):
         augment_scale: float = 0.0,
         augment_jitter: float = 0.0,
         augment_shuffle: bool = False,
+        read_cache_mb: float = 512,
     ) -> None:
-        super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points, action_dim)
+        super().__init__(data_dir, tasks, batch_size, num_workers, val_episodes, seed, max_episodes, num_points, action_dim,
+                         read_cache_mb)
         check_augmentation(augment_shift, augment_scale, augment_jitter)
         self.horizon, self.rgb, self.balance_tasks = horizon, rgb, balance_tasks
         self.augmentation = {"shift": augment_shift, "scale": augment_scale, "jitter": augment_jitter, "shuffle": augment_shuffle}
@@ -248,8 +260,8 @@ class ActionChunkDataModule(_DemoDataModule):
         if self.train_dataset is not None:
             return
         train, val = self._open_stores()
-        self.train_dataset = ActionChunkDataset(self.stores, train, self.horizon, self.rgb)
-        self.val_dataset = ActionChunkDataset(self.stores, val, self.horizon, self.rgb) if any(val) else []
+        self.train_dataset = ActionChunkDataset(self.stores, train, self.horizon, self.rgb, self.read_cache_mb)
+        self.val_dataset = ActionChunkDataset(self.stores, val, self.horizon, self.rgb, self.read_cache_mb) if any(val) else []
         self.instructions = self.train_dataset.instructions
 
     def training_frames(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -48,11 +48,12 @@ def button_store_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trained(button_store_dir, tmp_path_factory):
-    """A PointNet + state policy overfit on three button-press demonstrations."""
+    """A PointNet + state policy overfit on three button-press demonstrations. 400 steps: at 250 the
+    rollouts passed or failed with torch's thread count (a CLI test earlier in the suite sets one thread)."""
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("policy")
     module = SingleTaskPolicy(horizon=2, execute_steps=1, lr=3e-3, **DIMS)
-    trainer = Trainer(accelerator="cpu", max_steps=250, logger=False, enable_checkpointing=False,
+    trainer = Trainer(accelerator="cpu", max_steps=400, logger=False, enable_checkpointing=False,
                       enable_progress_bar=False, enable_model_summary=False, default_root_dir=out)
     trainer.fit(module, datamodule=datamodule(button_store_dir, TASK, num_points=128))
     path = out / "policy.ckpt"

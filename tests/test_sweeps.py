@@ -410,6 +410,40 @@ def test_points_run_now_and_a_later_run_fills_in_the_rest(small_store_dir, tmp_p
     assert [t.params["mask_ratio"] for t in trials] == [0.75, 0.5] and trials[0].datetime_complete == only.datetime_complete
 
 
+def test_reuse_key_is_what_a_trial_computes(small_store_dir, tmp_path):
+    from lift3dvla.sweeps.runner import reuse_key
+
+    masks = load_sweep(tiny_sweep(tmp_path, small_store_dir, "masks", space={
+        "mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 0.6]}}))
+    depths = load_sweep(tiny_sweep(tmp_path, small_store_dir, "depths", space={
+        "decoder_depth": {"stage": "pretrain", "key": "model.init_args.decoder_depth", "values": [1, 4]}}))
+    (half, _), (preset_mask, _) = masks.cells()  # configs/gcmae/cpu.yaml's ratio is 0.6; the tiny file's depth 1
+    (preset_depth, _), (deeper, _) = depths.cells()
+    assert reuse_key(masks, preset_mask, 0) == reuse_key(depths, preset_depth, 0)  # the same fit
+    assert len({reuse_key(masks, half, 0), reuse_key(masks, preset_mask, 0), reuse_key(depths, deeper, 0)}) == 3
+    assert reuse_key(masks, preset_mask, 0) != reuse_key(masks, preset_mask, 1)  # another seed
+    key = reuse_key(masks, preset_mask, 0)
+    (tmp_path / "tiny_pretrain.yaml").write_text(yaml.safe_dump({**TINY_PRETRAIN, "trainer": {**TINY_PRETRAIN["trainer"], "max_steps": 3}}))
+    assert reuse_key(masks, preset_mask, 0) != key  # a config file's content changed
+
+
+def test_a_point_another_study_computed_is_recorded_from_it(small_store_dir, tmp_path, monkeypatch, stages_in_process):
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
+    masks = tiny_sweep(tmp_path, small_store_dir, "masks", space={
+        "mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5, 0.6]}})
+    depths = tiny_sweep(tmp_path, small_store_dir, "depths", space={
+        "decoder_depth": {"stage": "pretrain", "key": "model.init_args.decoder_depth", "values": [1, 4]}})
+    assert sweep_main([str(masks)]) == 0
+    assert sweep_main([str(depths)]) == 0
+    _, preset_mask = trials_of("masks-cpu", url)
+    preset_depth, deeper = trials_of("depths-cpu", url)
+    assert preset_depth.user_attrs["reused_from"] == f"masks-cpu trial {preset_mask.number}"
+    assert preset_depth.value == preset_mask.value and preset_depth.user_attrs["log_dir"] == preset_mask.user_attrs["log_dir"]
+    assert not (tmp_path / f"runs/sweeps/depths-cpu/trial_{preset_depth.number}/pretrain").exists()  # nothing ran
+    assert "reused_from" not in deeper.user_attrs and (tmp_path / f"runs/sweeps/depths-cpu/trial_{deeper.number}/pretrain").is_dir()
+
+
 def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path, capsys, monkeypatch, stages_in_process):
     # mask_ratio 1.0 parses (a float) but GC-MAE refuses it when the trial builds the model; the
     # pre-flight builds only the first point (0.5), so the second point's trial is the one that fails.

@@ -5,10 +5,16 @@ A cell is done once it has a COMPLETE or PRUNED trial, and taken while it has a 
 heartbeat is fresh; a trial left RUNNING by a killed sweep goes stale after three missed beats, is
 failed (its ``error`` says so), and its cell runs again. A cell that failed in this run is not retried
 in it (the study goes on); a rerun of the command retries it once.
+
+A cell that computes what a COMPLETE trial of any study in the storage already computed (the same
+``reuse_key``: stages, config files by content, the overrides that change them, seed) is recorded
+from that trial without running (``reused_from`` names it): the ablations' grids share the preset's
+point (mask ratio 0.6 = decoder depth 4 = the full objective), three GC-MAE fits a seed otherwise.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import shutil
@@ -19,11 +25,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import optuna
+import yaml
 from optuna.trial import TrialState
 
 from lift3dvla.errors import first_line
 from lift3dvla.sweeps.spec import Param, Point, Sweep
-from lift3dvla.sweeps.stages import StageFailed, run_trial_stages
+from lift3dvla.sweeps.stages import StageFailed, eval_options, resolve_config, run_trial_stages
 from lift3dvla.sweeps.storage import claim_lock
 
 log = logging.getLogger(__name__)
@@ -32,6 +39,55 @@ TAKEN = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.
 
 def cell_key(params: dict) -> str:
     return json.dumps(params, sort_keys=True)
+
+
+def _merged_config(files: list[str]) -> dict:
+    """The config files of a stage merged in order (later keys win, dicts merged key by key)."""
+    merged: dict = {}
+
+    def merge(into: dict, update: dict) -> None:
+        for key, value in update.items():
+            if isinstance(value, dict) and isinstance(into.get(key), dict):
+                merge(into[key], value)
+            else:
+                into[key] = value
+
+    for file in files:
+        path = resolve_config(file)
+        loaded = yaml.safe_load(path.read_text()) if path is not None else None
+        if isinstance(loaded, dict):
+            merge(merged, loaded)
+    return merged
+
+
+_MISSING = object()
+
+
+def _config_value(config: dict, dotted: str) -> object:
+    node: object = config
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+def reuse_key(sweep: Sweep, point: Point, seed: int) -> str:
+    """What a trial computes, whatever its study: its stages, each fit stage's config files (by content),
+    the overrides that change them (the last of a repeated key; one equal to the files' own value is
+    dropped), the evaluation's options and the seed."""
+    fit_stages = [stage for stage in point.stages if stage != "evaluate"]
+    key: dict = {"stages": list(point.stages), "seed": seed, "configs": {}, "overrides": {}}
+    for stage in fit_stages:
+        files = [*sweep.configs.get(stage, []), *sweep.last_configs.get(stage, [])]
+        key["configs"][stage] = [hashlib.sha256(path.read_bytes()).hexdigest() if (path := resolve_config(f)) else f for f in files]
+        merged = _merged_config(sweep.configs.get(stage, []))
+        last = dict(point.overrides.get(stage, []))
+        key["overrides"][stage] = sorted((name, json.dumps(value, default=str)) for name, value in last.items()
+                                         if sweep.last_configs.get(stage) or _config_value(merged, name) != value)
+    if "evaluate" in point.stages:
+        key["evaluate"] = json.dumps(eval_options(sweep, point), sort_keys=True, default=str)
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass
@@ -105,8 +161,22 @@ class Run:
     def _mark(self, trial: optuna.Trial, point: Point, seed: int) -> None:
         self.storage.record_heartbeat(trial._trial_id)
         for key, value in {"cell": cell_key({**point.params, "seed": seed}), "point": point.label, "seed": seed,
-                           "run": self.run_id, "log_dir": str((self.save_dir / f"trial_{trial.number}").resolve())}.items():
+                           "run": self.run_id, "log_dir": str((self.save_dir / f"trial_{trial.number}").resolve()),
+                           "reuse_key": reuse_key(self.sweep, point, seed)}.items():
             trial.set_user_attr(key, value)
+
+    def _completed_elsewhere(self, key: str) -> tuple[str, optuna.trial.FrozenTrial] | None:
+        """A COMPLETE trial with this ``reuse_key`` that logged this sweep's objective, in any study of the
+        storage (this one's own cells are never run twice anyway), with its study's name."""
+        for summary in optuna.get_all_study_summaries(self.storage, include_best_trial=False):
+            if summary.study_name == self.study.study_name:
+                continue
+            study_id = self.storage.get_study_id_from_name(summary.study_name)
+            for done in self.storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,)):
+                logged = done.user_attrs.get("metrics", {})
+                if done.user_attrs.get("reuse_key") == key and any(self.sweep.metric in m for m in logged.values()):
+                    return summary.study_name, done
+        return None
 
     def worker(self, name: str) -> None:
         beat = self.storage.heartbeat_interval
@@ -134,9 +204,17 @@ class Run:
         value, metrics, commands = None, {}, {}
         info = {"metrics": metrics, "config": commands}
         try:
-            run_trial_stages(self.sweep, point, seed, save_dir=self.save_dir, trial=trial.number, trial_id=trial._trial_id,
-                             storage=self.storage_url, metrics=metrics, commands=commands,
-                             on_stage=lambda stage: log.info("%s: %s", prefix, stage))
+            donor = self._completed_elsewhere(reuse_key(self.sweep, point, seed))
+            if donor is not None:
+                study_name, done = donor
+                metrics.update(done.user_attrs.get("metrics", {}))
+                commands.update(done.user_attrs.get("config", {}))
+                info.update(reused_from=f"{study_name} trial {done.number}", log_dir=done.user_attrs.get("log_dir", ""))
+                log.info("%s: computed already by %s trial %d; recorded from it", prefix, study_name, done.number)
+            else:
+                run_trial_stages(self.sweep, point, seed, save_dir=self.save_dir, trial=trial.number, trial_id=trial._trial_id,
+                                 storage=self.storage_url, metrics=metrics, commands=commands,
+                                 on_stage=lambda stage: log.info("%s: %s", prefix, stage))
             value = next((m[self.sweep.metric] for m in reversed(list(metrics.values())) if self.sweep.metric in m), None)
             if value is None:
                 raise RuntimeError(f"no stage logged the objective {self.sweep.metric!r}; logged: "

@@ -30,12 +30,12 @@ from lift3dvla.data.collect import CollectConfig, collect_task
 from lift3dvla.data.workers import init_worker
 
 
-def render_rate(camera, data, frames: int) -> tuple[int, float]:
-    """(frames, seconds) of ``frames`` bare one-pass RGB + depth renders of the current scene."""
-    camera.render_images(data, rgb=True)
+def timed(render, frames: int) -> tuple[int, float]:
+    """(frames, seconds) of ``frames`` calls of ``render`` after one untimed call."""
+    render()
     start = time.perf_counter()
     for _ in range(frames):
-        camera.render_images(data, rgb=True)
+        render()
     return frames, time.perf_counter() - start
 
 
@@ -56,13 +56,9 @@ def stock_rate(env, frames: int) -> float:
         stock.render()
         stock.disable_depth_rendering()
 
-    render()
-    start = time.perf_counter()
-    for _ in range(frames):
-        render()
-    rate = frames / (time.perf_counter() - start)
+    count, seconds = timed(render, frames)
     stock.close()
-    return rate
+    return count / seconds
 
 
 def collection_run(task: str, episodes: int, out: str) -> tuple[int, float]:
@@ -81,7 +77,7 @@ def interleaved_rates(task: str, rounds: int, episodes: int, render_frames: int,
     try:
         for round_index in range(rounds):
             for key, (frames, seconds) in (
-                ("render", render_rate(env.camera, env.metaworld_env.data, render_frames)),
+                ("render", timed(lambda: env.camera.render_images(env.metaworld_env.data, rgb=True), render_frames)),
                 ("collect", collection_run(task, episodes, str(Path(out, f"round{round_index}")))),
             ):
                 totals[key][0] += frames

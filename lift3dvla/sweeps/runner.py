@@ -25,12 +25,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import optuna
-import yaml
 from optuna.trial import TrialState
 
 from lift3dvla.errors import first_line
 from lift3dvla.sweeps.spec import Param, Point, Sweep
-from lift3dvla.sweeps.stages import StageFailed, eval_options, resolve_config, run_trial_stages
+from lift3dvla.sweeps.stages import StageFailed, config_value, eval_options, merged_config, resolve_config, run_trial_stages
 from lift3dvla.sweeps.storage import claim_lock
 
 log = logging.getLogger(__name__)
@@ -39,37 +38,6 @@ TAKEN = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.
 
 def cell_key(params: dict) -> str:
     return json.dumps(params, sort_keys=True)
-
-
-def _merged_config(files: list[str]) -> dict:
-    """The config files of a stage merged in order (later keys win, dicts merged key by key)."""
-    merged: dict = {}
-
-    def merge(into: dict, update: dict) -> None:
-        for key, value in update.items():
-            if isinstance(value, dict) and isinstance(into.get(key), dict):
-                merge(into[key], value)
-            else:
-                into[key] = value
-
-    for file in files:
-        path = resolve_config(file)
-        loaded = yaml.safe_load(path.read_text()) if path is not None else None
-        if isinstance(loaded, dict):
-            merge(merged, loaded)
-    return merged
-
-
-_MISSING = object()
-
-
-def _config_value(config: dict, dotted: str) -> object:
-    node: object = config
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return _MISSING
-        node = node[part]
-    return node
 
 
 def reuse_key(sweep: Sweep, point: Point, seed: int) -> str:
@@ -81,10 +49,10 @@ def reuse_key(sweep: Sweep, point: Point, seed: int) -> str:
     for stage in fit_stages:
         files = [*sweep.configs.get(stage, []), *sweep.last_configs.get(stage, [])]
         key["configs"][stage] = [hashlib.sha256(path.read_bytes()).hexdigest() if (path := resolve_config(f)) else f for f in files]
-        merged = _merged_config(sweep.configs.get(stage, []))
+        merged = merged_config(sweep.configs.get(stage, []))
         last = dict(point.overrides.get(stage, []))
         key["overrides"][stage] = sorted((name, json.dumps(value, default=str)) for name, value in last.items()
-                                         if sweep.last_configs.get(stage) or _config_value(merged, name) != value)
+                                         if sweep.last_configs.get(stage) or config_value(merged, name) != value)
     if "evaluate" in point.stages:
         key["evaluate"] = json.dumps(eval_options(sweep, point), sort_keys=True, default=str)
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
@@ -204,7 +172,7 @@ class Run:
         value, metrics, commands = None, {}, {}
         info = {"metrics": metrics, "config": commands}
         try:
-            donor = self._completed_elsewhere(reuse_key(self.sweep, point, seed))
+            donor = self._completed_elsewhere(self.storage.get_trial_user_attrs(trial._trial_id)["reuse_key"])  # set by _mark
             if donor is not None:
                 study_name, done = donor
                 metrics.update(done.user_attrs.get("metrics", {}))

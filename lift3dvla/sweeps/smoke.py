@@ -19,11 +19,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import yaml
-
 from lift3dvla.sweeps.preflight import preflight_cells
 from lift3dvla.sweeps.spec import Point, Sweep, SweepError
-from lift3dvla.sweeps.stages import StageFailed, resolve_config, run_trial_stages
+from lift3dvla.sweeps.stages import StageFailed, config_value, merged_config, run_trial_stages
 
 log = logging.getLogger(__name__)
 
@@ -39,14 +37,8 @@ SMOKE_EVAL = {"episodes": 1, "max_steps": 5, "workers": 0}
 
 def model_class(configs: list[str]) -> str | None:
     """The ``model.class_path`` the last of ``configs`` that names one gives."""
-    found = None
-    for config in configs:
-        path = resolve_config(config)
-        text = yaml.safe_load(path.read_text()) if path else None
-        model = text.get("model") if isinstance(text, dict) else None
-        if isinstance(model, dict) and model.get("class_path"):
-            found = model["class_path"]
-    return found
+    found = config_value(merged_config(configs), "model.class_path")
+    return found if isinstance(found, str) and found else None
 
 
 def smoke_config(stage: str, configs: list[str]) -> str:

@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+import yaml
+
 from lift3dvla.sweeps.spec import Point, Sweep
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
@@ -44,6 +46,39 @@ def resolve_config(path: str) -> Path | None:
         if candidate.is_file():
             return candidate
     return None
+
+
+def merged_config(files: list[str]) -> dict:
+    """A stage's config files merged in order, as ``-c a -c b`` reads them: later keys win, mappings are
+    merged key by key; a file that is missing or not a mapping adds nothing."""
+    merged: dict = {}
+
+    def merge(into: dict, update: dict) -> None:
+        for key, value in update.items():
+            if isinstance(value, dict) and isinstance(into.get(key), dict):
+                merge(into[key], value)
+            else:
+                into[key] = value
+
+    for file in files:
+        path = resolve_config(file)
+        loaded = yaml.safe_load(path.read_text()) if path is not None else None
+        if isinstance(loaded, dict):
+            merge(merged, loaded)
+    return merged
+
+
+MISSING = object()  # config_value's answer for a key the config does not hold
+
+
+def config_value(config: dict, dotted: str) -> Any:
+    """``config["model"]["init_args"]["mask_ratio"]`` for ``"model.init_args.mask_ratio"``, else MISSING."""
+    node: Any = config
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return MISSING
+        node = node[part]
+    return node
 
 
 def cli_value(value: Any) -> str:

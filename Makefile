@@ -7,6 +7,10 @@ STAMP := $(VENV)/.installed
 # PostgreSQL, whose server the sweep tests start on a free localhost port (multi-machine storages).
 DEB_PACKAGES := libosmesa6 libegl1 libegl-mesa0 libgl1 libglfw3 postgresql
 QUICKSTART_DIR ?= runs/quickstart
+# The fast suite runs in worker processes (pytest-xdist), one per core up to 4, each with one torch
+# thread: a single pytest process keeps one of two cores busy, and one thread a worker keeps the tests'
+# numerics the same on any machine. `make test TEST_WORKERS=1` runs it in one process.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$(( n < 4 ? n : 4 )))
 
 .PHONY: install test test-all quickstart bench clean
 
@@ -25,10 +29,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: install
-	$(BIN)/python -m pytest -m "not slow" -q
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -m "not slow" -q -n $(TEST_WORKERS)
 
-test-all: install
-	$(BIN)/python -m pytest -q
+# The slow tests one at a time: they time kills, start DDP pairs, pools and PostgreSQL of their own.
+test-all: test
+	$(BIN)/python -m pytest -m slow -q
 
 quickstart: install
 	QUICKSTART_DIR=$(QUICKSTART_DIR) bash scripts/quickstart.sh

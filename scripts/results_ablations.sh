@@ -19,6 +19,8 @@
 #
 #   bash scripts/results_ablations.sh                     # everything, in that order
 #   LEVELS=screening bash scripts/results_ablations.sh    # the screenings only
+#   SEEDS=0 LEVELS=screening bash scripts/results_ablations.sh  # seed 0 of every point first: each grid's
+#                                         # shape hours sooner; SEEDS=1,2 later fills in the rest
 #   DRY_RUN=1 bash scripts/results_ablations.sh           # check every study and print its trials
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,7 +32,7 @@ ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
 OUT=${RESULTS_OUT:-docs/results/ablations}
 FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
-SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run})
+SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"})
 REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage sqlite:///runs/sweeps/optuna.db)
 QUIET=(--set pretrain.trainer.enable_progress_bar=false)
 RGB_DATA=runs/data/confirm-rgb

@@ -35,7 +35,21 @@ def test_ridge_recovers_a_planted_linear_signal_and_not_shuffled_targets():
     shuffled = rng.permutation(y)
     r2, alpha = ridge_probe(x[:480], shuffled[:480], x[480:], shuffled[480:], groups[:480])
     assert r2.max() < 0.1, r2
-    assert alpha >= 10  # nothing to fit: the inner split picks a strong penalty
+    assert (alpha >= 10).all()  # nothing to fit: the inner split picks a strong penalty
+
+
+def test_a_target_the_features_cannot_read_leaves_the_others_penalty_alone():
+    # A weak signal spread over many features wants a light penalty; a column of noise wants a strong
+    # one. Probed together, each column must score what it scores alone.
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 150))
+    signal = x @ rng.normal(size=150) * 0.05 + 0.05 * rng.normal(size=400)
+    y = np.stack([signal, rng.normal(size=400) * 10], 1)
+    groups = np.repeat(np.arange(40), 10)
+    together, alphas = ridge_probe(x[:320], y[:320], x[320:], y[320:], groups[:320])
+    alone, _ = ridge_probe(x[:320], y[:320, :1], x[320:], y[320:, :1], groups[:320])
+    assert alone[0] > 0.7 and together[0] == pytest.approx(alone[0]), (together, alone)
+    assert alphas[1] > alphas[0]
 
 
 def test_probe_on_a_store(small_store):

@@ -117,27 +117,30 @@ def ridge_probe(
     y_test: np.ndarray,
     groups: np.ndarray | None = None,
     alphas: tuple[float, ...] = RIDGE_ALPHAS,
-) -> tuple[np.ndarray, float]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Ridge regression fitted on the training rows, R^2 per target column on the test rows.
 
-    The penalty is chosen among ``alphas`` on a held-out quarter of the training ``groups``
-    (episodes: neighbouring frames of one episode are near copies, so rows would leak), then refitted
-    on all training rows. -> (R^2 per column, chosen alpha).
+    The penalty is chosen per target column among ``alphas`` on a held-out quarter of the training
+    ``groups`` (episodes: neighbouring frames of one episode are near copies, so rows would leak), then
+    refitted on all training rows. Per column, because one penalty for all of them is set by the
+    columns the features cannot read: a goal no point shows wants a strong one, and the hand's R^2 pays
+    for it (measured on a GC-MAE encoder: hand 0.89 with one penalty, 0.95 with its own).
+    -> (R^2 per column, chosen alpha per column).
     """
     x_train, x_test = _standardize(x_train, x_test)
     groups = np.arange(len(x_train)) if groups is None else np.asarray(groups)
     unique = np.unique(groups)
     held = unique[np.random.default_rng(0).permutation(len(unique))[: max(1, len(unique) // 4)]]
     inner_val = np.isin(groups, held)
-    alpha = alphas[0]
+    chosen = np.zeros(y_train.shape[1], dtype=np.int64)
     if 0 < inner_val.sum() < len(groups):
-        scores = []
-        for w, b in _ridge(x_train[~inner_val], y_train[~inner_val], alphas):
-            r2 = r2_score(y_train[inner_val], x_train[inner_val] @ w + b)
-            scores.append(np.nanmean(r2) if np.isfinite(r2).any() else -np.inf)
-        alpha = alphas[int(np.argmax(scores))]
-    ((weights, bias),) = _ridge(x_train, y_train, (alpha,))
-    return r2_score(y_test, x_test @ weights + bias), alpha
+        scores = np.stack([r2_score(y_train[inner_val], x_train[inner_val] @ w + b)
+                           for w, b in _ridge(x_train[~inner_val], y_train[~inner_val], alphas)])  # (alphas, columns)
+        chosen = np.where(np.isfinite(scores), scores, -np.inf).argmax(0)
+    fits = _ridge(x_train, y_train, alphas)
+    weights = np.stack([fits[a][0][:, c] for c, a in enumerate(chosen)], 1)
+    bias = np.array([fits[a][1][c] for c, a in enumerate(chosen)])
+    return r2_score(y_test, x_test @ weights + bias), np.asarray(alphas)[chosen]
 
 
 @dataclass

@@ -10,10 +10,12 @@
 #      images; the paper13 stores have none), the same seeds as paper13's;
 #   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with the table's stage-1 encoder.
 # The studies live in runs/sweeps/optuna.db; a snapshot of it, $RESULTS_OUT/optuna.db (SQLite's online backup,
-# taken after each study and whenever `SNAPSHOT_ONLY=1 bash scripts/results_ablations.sh` runs beside a sweep),
+# taken after each study and whenever `SNAPSHOT_ONLY=1 bash scripts/results_ablations.sh` runs beside a sweep, which
+# also writes every study's report so far),
 # is committed with the CSVs, and a machine without runs/sweeps/optuna.db starts from it: finished trials are
 # kept across machines, a trial cut off goes stale and runs again.
-# After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv (commit them as they grow); at the end
+# After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv and its printed report (intervals and the
+# computed ordering statements) to <study>.txt (commit them as they grow); at the end
 # notebooks/ablations.ipynb runs headless and writes its PNGs (each study beside the paper's numbers) to
 # $FIGURES_OUT (default docs/results/figures), which docs/results.md links.
 #
@@ -51,14 +53,19 @@ target.execute("VACUUM")
 target.close()
 source.close()' "$STORAGE_FILE" "$SNAPSHOT"
 }
-report() {  # report STUDY: its CSV, unless this is a dry run
+report() {  # report STUDY: its CSV and the printed report (intervals, ordering statements), unless a dry run
   [ -n "${DRY_RUN:-}" ] && return
   mkdir -p "$OUT"
-  "${REPORT[@]}" "$1" --out "$OUT/$1.csv"
+  "${REPORT[@]}" "$1" --out "$OUT/$1.csv" | tee "$OUT/$1.txt"
   snapshot
 }
 mkdir -p runs/sweeps
-if [ -n "${SNAPSHOT_ONLY:-}" ]; then
+if [ -n "${SNAPSHOT_ONLY:-}" ]; then  # beside a running sweep: every study's report so far, then the snapshot
+  [ -f "$STORAGE_FILE" ] || { echo "no $STORAGE_FILE to report or snapshot" >&2; exit 2; }
+  for study in $("$PYTHON" -c 'import optuna, sys
+print(" ".join(s.study_name for s in optuna.get_all_study_summaries(sys.argv[1])))' "sqlite:///$STORAGE_FILE"); do
+    report "$study"
+  done
   snapshot
   exit 0
 fi

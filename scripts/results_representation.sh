@@ -21,43 +21,15 @@ OUT=${OUT_DIR:-docs/results/representation}
 PROBE_TASKS=${PROBE_TASKS:-shelf-place,hand-insert}
 SETS_TASK=${SETS_TASK:-shelf-place}
 SETS=${SETS:-lora,lift3d,all}
-CLI=("$PYTHON" -m lift3dvla.cli)
-log() { echo "== $(date +%H:%M:%S) $*"; }
 for set in ${SETS//,/ }; do
   case $set in lora|lift3d|all) ;; *) echo "SETS: unknown trainable set '$set' (allowed: lora, lift3d, all)" >&2; exit 2 ;; esac
 done
 mkdir -p "$OUT"
+# shellcheck source=scripts/representation_rows.sh
+source scripts/representation_rows.sh
 
 log "collect 20 demonstrations of the 13 paper tasks into $DATA"
 "${CLI[@]}" collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 --no-rgb --workers 2 --no-progress
-
-gcmae() {  # gcmae VERSION [overrides...]: one resumable GC-MAE fit into runs/gcmae-cpu/VERSION
-  local version=$1; shift
-  if [ ! -f "runs/gcmae-cpu/$version/done" ]; then
-    log "GC-MAE $version"
-    "${CLI[@]}" fit -c configs/gcmae/cpu.yaml --data.init_args.data_dir "$DATA" --trainer.logger.init_args.version "$version" \
-      --trainer.enable_progress_bar false --trainer.plugins null "$@" --ckpt_path last  # float32, as recorded
-    touch "runs/gcmae-cpu/$version/done"
-  fi
-}
-probe() {  # probe ROW ENCODER [tasks]
-  local json="$OUT/probe-$1.json"
-  [ -f "$json" ] && return
-  log "probe $1"
-  "${CLI[@]}" probe --encoder "$2" --data-dir "$DATA" --tasks "${3:-$PROBE_TASKS}" --out "$json"
-}
-# This section's policies keep the preset's settings of its time: CLS (or PointNet's max) pooling and a
-# constant learning rate (the preset has since moved to mean_max, all and cosine: "Stage-2 budget").
-policy() {  # policy VERSION TASK [overrides...]: a resumable mlp-cpu fit into runs/policy-mlp-cpu/VERSION
-  local version=$1 task=$2; shift 2
-  if [ ! -f "runs/policy-mlp-cpu/$version/done" ]; then
-    log "fit policy $version"
-    "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml --data.init_args.data_dir "$DATA" --data.init_args.tasks "$task" \
-      --model.init_args.pooling encoder --model.init_args.lr_schedule constant \
-      --trainer.logger.init_args.version "$version" --trainer.enable_progress_bar false --trainer.plugins null "$@" --ckpt_path last
-    touch "runs/policy-mlp-cpu/$version/done"
-  fi
-}
 
 gcmae paper13
 ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
@@ -65,19 +37,13 @@ ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
 probe gcmae "$ENCODER"
 
 # Fresh (unpretrained) encoders, one per positional fix: what lifting alone gives the features.
-for variant in outside-axis consistent-axis consistent-oriented; do
-  file="runs/fresh-$variant.pt"
-  [ -f "$file" ] || "$PYTHON" -c "
-import sys, torch
-from lift3dvla.models import LiftedPointEncoder
-torch.manual_seed(0)
-faces, grid = sys.argv[1].split('-')
-LiftedPointEncoder(faces=faces, scratch_grid=grid).save_export(sys.argv[2])" "$variant" "$file"
-  probe "fresh-$variant" "$file"
+for variant in $FRESH_VARIANTS; do
+  fresh_encoder "$variant"
+  probe "fresh-$variant" "runs/fresh-$variant.pt"
 done
 
 for task in ${PROBE_TASKS//,/ }; do
-  policy "pointnet-$task" "$task" --model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder
+  pointnet "$task"
   probe "pointnet-$task" "runs/policy-mlp-cpu/pointnet-$task/checkpoints/last.ckpt" "$task"
 done
 
@@ -92,11 +58,7 @@ for set in ${SETS//,/ }; do
   fi
 done
 
-# main's encoder before this section's fixes, as docs/results.md's single-task table had it (the CPU
-# preset's settings then, stopped at step 150; frame_gap 1; one task here, button-press, the quickstart's).
-gcmae before --data.init_args.tasks button-press --data.init_args.frame_gap 1 --trainer.max_steps 150 \
-  --trainer.val_check_interval 50 --model.init_args.dynamic_residual false \
-  --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
+before_encoder
 probe before runs/gcmae-cpu/before/checkpoints/encoder.pt
 
 # 6. The decoders add positions to the mask queries only (decoder_positions: queries), so the encoder's

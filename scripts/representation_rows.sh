@@ -1,0 +1,54 @@
+# Sourced by scripts/results_representation.sh and scripts/results_probe_per_axis.sh: the representation
+# section's encoders, each built once (rerunning skips what is done), and their probes. The caller sets
+# PYTHON, DATA (the stores fits train on and probes read), OUT (where probe JSONs go) and PROBE_TASKS.
+CLI=("$PYTHON" -m lift3dvla.cli)
+log() { echo "== $(date +%H:%M:%S) $*"; }
+
+gcmae() {  # gcmae VERSION [overrides...]: one resumable GC-MAE fit into runs/gcmae-cpu/VERSION
+  local version=$1; shift
+  if [ ! -f "runs/gcmae-cpu/$version/done" ]; then
+    log "GC-MAE $version"
+    "${CLI[@]}" fit -c configs/gcmae/cpu.yaml --data.init_args.data_dir "$DATA" --trainer.logger.init_args.version "$version" \
+      --trainer.enable_progress_bar false --trainer.plugins null "$@" --ckpt_path last  # float32, as recorded
+    touch "runs/gcmae-cpu/$version/done"
+  fi
+}
+probe() {  # probe ROW ENCODER [tasks]: $OUT/probe-ROW.json from the stores in $DATA
+  local json="$OUT/probe-$1.json"
+  [ -f "$json" ] && return
+  log "probe $1 on $DATA"
+  mkdir -p "$OUT"
+  "${CLI[@]}" probe --encoder "$2" --data-dir "$DATA" --tasks "${3:-$PROBE_TASKS}" --out "$json"
+}
+# This section's policies keep the preset's settings of its time: CLS (or PointNet's max) pooling and a
+# constant learning rate (the preset has since moved to mean_max, all and cosine: "Stage-2 budget").
+policy() {  # policy VERSION TASK [overrides...]: a resumable mlp-cpu fit into runs/policy-mlp-cpu/VERSION
+  local version=$1 task=$2; shift 2
+  if [ ! -f "runs/policy-mlp-cpu/$version/done" ]; then
+    log "fit policy $version"
+    "${CLI[@]}" fit -c configs/policy/mlp-cpu.yaml --data.init_args.data_dir "$DATA" --data.init_args.tasks "$task" \
+      --model.init_args.pooling encoder --model.init_args.lr_schedule constant \
+      --trainer.logger.init_args.version "$version" --trainer.enable_progress_bar false --trainer.plugins null "$@" --ckpt_path last
+    touch "runs/policy-mlp-cpu/$version/done"
+  fi
+}
+pointnet() {  # pointnet TASK: PointNet trained end to end by the policy on TASK (runs/policy-mlp-cpu/pointnet-TASK)
+  policy "pointnet-$1" "$1" --model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder
+}
+fresh_encoder() {  # fresh_encoder VARIANT (faces-grid, e.g. consistent-oriented): runs/fresh-VARIANT.pt, weights seed 0
+  local file="runs/fresh-$1.pt"
+  [ -f "$file" ] || "$PYTHON" -c "
+import sys, torch
+from lift3dvla.models import LiftedPointEncoder
+torch.manual_seed(0)
+faces, grid = sys.argv[1].split('-')
+LiftedPointEncoder(faces=faces, scratch_grid=grid).save_export(sys.argv[2])" "$1" "$file"
+}
+FRESH_VARIANTS="outside-axis consistent-axis consistent-oriented"
+# main's encoder before the section's fixes, as docs/results.md's single-task table had it (the CPU preset's
+# settings then, stopped at step 150; frame_gap 1; one task, button-press, the quickstart's).
+before_encoder() {
+  gcmae before --data.init_args.tasks button-press --data.init_args.frame_gap 1 --trainer.max_steps 150 \
+    --trainer.val_check_interval 50 --model.init_args.dynamic_residual false \
+    --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
+}

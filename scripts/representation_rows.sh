@@ -35,6 +35,9 @@ policy() {  # policy VERSION TASK [overrides...]: a resumable mlp-cpu fit into r
 pointnet() {  # pointnet TASK: PointNet trained end to end by the policy on TASK (runs/policy-mlp-cpu/pointnet-TASK)
   policy "pointnet-$1" "$1" --model.init_args.encoder_path null --model.init_args.encoder lift3dvla.models.PointNetEncoder
 }
+probe_pointnet() {  # probe_pointnet TASK: that policy's PointNet, probed on TASK only (it trained on it)
+  probe "pointnet-$1" "runs/policy-mlp-cpu/pointnet-$1/checkpoints/last.ckpt" "$1"
+}
 fresh_encoder() {  # fresh_encoder VARIANT (faces-grid, e.g. consistent-oriented): runs/fresh-VARIANT.pt, weights seed 0
   local file="runs/fresh-$1.pt"
   [ -f "$file" ] || "$PYTHON" -c "
@@ -44,6 +47,7 @@ torch.manual_seed(0)
 faces, grid = sys.argv[1].split('-')
 LiftedPointEncoder(faces=faces, scratch_grid=grid).save_export(sys.argv[2])" "$1" "$file"
 }
+probe_fresh() { probe "fresh-$1" "runs/fresh-$1.pt"; }  # probe_fresh VARIANT
 FRESH_VARIANTS="outside-axis consistent-axis consistent-oriented"
 # main's encoder before the section's fixes, as docs/results.md's single-task table had it (the CPU preset's
 # settings then, stopped at step 150; frame_gap 1; one task, button-press, the quickstart's).
@@ -52,3 +56,4 @@ before_encoder() {
     --trainer.val_check_interval 50 --model.init_args.dynamic_residual false \
     --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
 }
+probe_before() { probe before runs/gcmae-cpu/before/checkpoints/encoder.pt; }

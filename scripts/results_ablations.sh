@@ -64,9 +64,8 @@ if [ -n "${SNAPSHOT_ONLY:-}" ]; then  # beside a running sweep: every study's re
   [ -f "$STORAGE_FILE" ] || { echo "no $STORAGE_FILE to report or snapshot" >&2; exit 2; }
   for study in $("$PYTHON" -c 'import optuna, sys
 print(" ".join(s.study_name for s in optuna.get_all_study_summaries(sys.argv[1])))' "sqlite:///$STORAGE_FILE"); do
-    report "$study"
+    report "$study"  # each report ends with a snapshot
   done
-  snapshot
   exit 0
 fi
 if [ ! -f "$STORAGE_FILE" ] && [ -f "$SNAPSHOT" ]; then

@@ -34,13 +34,10 @@ probe_all() {  # probe_all ROWS...: each row's probe on the stores of $DATA into
   local row
   for row in "$@"; do
     case $row in
-      fresh-*) probe "$row" "runs/$row.pt" ;;
-      before) probe before runs/gcmae-cpu/before/checkpoints/encoder.pt ;;
+      fresh-*) probe_fresh "${row#fresh-}" ;;
+      before) probe_before ;;
       gcmae-mask0.2-bf16) probe "$row" "$GCMAE_ENCODER" ;;
-      pointnet)
-        for task in ${PROBE_TASKS//,/ }; do
-          probe "pointnet-$task" "runs/policy-mlp-cpu/pointnet-$task/checkpoints/last.ckpt" "$task"
-        done ;;
+      pointnet) for task in ${PROBE_TASKS//,/ }; do probe_pointnet "$task"; done ;;
     esac
   done
 }

@@ -39,12 +39,12 @@ probe gcmae "$ENCODER"
 # Fresh (unpretrained) encoders, one per positional fix: what lifting alone gives the features.
 for variant in $FRESH_VARIANTS; do
   fresh_encoder "$variant"
-  probe "fresh-$variant" "runs/fresh-$variant.pt"
+  probe_fresh "$variant"
 done
 
 for task in ${PROBE_TASKS//,/ }; do
   pointnet "$task"
-  probe "pointnet-$task" "runs/policy-mlp-cpu/pointnet-$task/checkpoints/last.ckpt" "$task"
+  probe_pointnet "$task"
 done
 
 for set in ${SETS//,/ }; do
@@ -59,7 +59,7 @@ for set in ${SETS//,/ }; do
 done
 
 before_encoder
-probe before runs/gcmae-cpu/before/checkpoints/encoder.pt
+probe_before
 
 # 6. The decoders add positions to the mask queries only (decoder_positions: queries), so the encoder's
 # own tokens must say where they are (the dynamic branch has no queries): the preset's budget otherwise.

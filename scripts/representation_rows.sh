@@ -57,3 +57,20 @@ before_encoder() {
     --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
 }
 probe_before() { probe before runs/gcmae-cpu/before/checkpoints/encoder.pt; }
+screening_encoder() {  # screening_encoder STUDY PARAM VALUE SEED: the encoder.pt of that screening trial, once COMPLETE
+  "$PYTHON" - "$@" <<'PY'
+import sys
+from pathlib import Path
+
+import optuna
+
+study, param, value, seed = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+trials = optuna.load_study(study_name=study, storage="sqlite:///runs/sweeps/optuna.db").trials
+done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE
+        and t.params.get(param) == value and t.params.get("seed") == seed]
+if not done:  # an encoder.pt is written at every checkpoint, so a running trial's is not the trial's result
+    sys.exit(f"{study}: no COMPLETE trial with {param}={value}, seed {seed} yet (scripts/results_ablations.sh runs it)")
+print(Path(done[-1].user_attrs["log_dir"]) / "pretrain" / "checkpoints" / "encoder.pt")
+PY
+}

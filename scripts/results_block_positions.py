@@ -15,7 +15,8 @@ episodes whose object lies nearer or farther than ``--split`` metres from every 
 ``--features RUN ...`` (policy run directories or checkpoints) also asks whether each policy's pooled
 encoder feature says where the object is in those episodes: a ridge regression from the feature to the
 object's table position, fitted on the training demonstrations' first frames (every 3rd of the first
-15, before anything moves it; the penalty chosen on them by leave-one-episode-out), scored on the
+15, before anything moves it; the penalty per axis chosen on held-out training episodes, as ``lift3dvla
+probe`` chooses it; before 2026-12-21 one penalty by leave-one-episode-out), scored on the
 evaluation episodes' first frames, the mean error in cm for the near and the far episodes. Beside it,
 whether the encoder's tokens say where the object is when read by position rather than pooled: one
 soft-argmax keypoint (``TokenKeypoints``) fitted on the same frames to the object's table position, on the
@@ -39,6 +40,7 @@ from lift3dvla.data import DemoStore
 from lift3dvla.data.datamodules import split_episodes
 from lift3dvla.data.store import store_path
 from lift3dvla.envs import MetaWorldPointCloudEnv
+from lift3dvla.evaluation.probe import ridge_predict
 from lift3dvla.models.heads import TokenKeypoints
 
 OBJECT = slice(4, 7)  # MetaWorld's observation: hand xyz, gripper, first object's xyz, ...
@@ -121,24 +123,9 @@ def nearest_keypoint(policy, frame_tokens: tuple[torch.Tensor, torch.Tensor], ob
 
 
 def ridge_errors(train_x: np.ndarray, train_y: np.ndarray, groups: np.ndarray, test_x: np.ndarray, test_y: np.ndarray) -> np.ndarray:
-    """Per test row, the distance between the ridge prediction and ``test_y``; the penalty chosen by
-    leave-one-group-out on the training rows."""
-    mean, std = train_x.mean(0), train_x.std(0) + 1e-6
-    a, b = (train_x - mean) / std, (test_x - mean) / std
-
-    def fit(x, y, lam):
-        return np.linalg.solve(x.T @ x + lam * np.eye(x.shape[1]), x.T @ (y - y.mean(0))), y.mean(0)
-
-    def held_out_error(lam):
-        errors = []
-        for g in np.unique(groups):
-            w, m = fit(a[groups != g], train_y[groups != g], lam)
-            errors.append(np.linalg.norm(a[groups == g] @ w + m - train_y[groups == g], axis=1).mean())
-        return np.mean(errors)
-
-    lam = min((0.1, 1.0, 10.0, 100.0, 1000.0), key=held_out_error)
-    w, m = fit(a, train_y, lam)
-    return np.linalg.norm(b @ w + m - test_y, axis=1)
+    """Per test row, the distance between the feature probe's ridge prediction (``ridge_predict``: the
+    penalty per column, chosen on held-out training episodes) and ``test_y``."""
+    return np.linalg.norm(ridge_predict(train_x, train_y, test_x, groups)[0] - test_y, axis=1)
 
 
 def main() -> None:

@@ -8,7 +8,7 @@
 #
 # Rows: the fresh encoders, main's encoder before the fixes and the PointNet policies, built as
 # scripts/results_representation.sh builds them (scripts/representation_rows.sh); GC-MAE: $GCMAE_ENCODER,
-# by default the mask-ratio screening's trial at ratio 0.2, seed 0 (the CPU preset at mask ratio 0.2, bf16;
+# by default the mask-ratio screening's trial at ratio 0.2, seed 0, once COMPLETE (the CPU preset at mask ratio 0.2, bf16;
 # scripts/results_ablations.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,10 +17,10 @@ DATA=${DATA_DIR:-runs/data/paper13}
 DATA50=${DATA50_DIR:-runs/data/probe50}
 OUT=${OUT_DIR:-docs/results/representation/per-axis}
 PROBE_TASKS=shelf-place,hand-insert
-GCMAE_ENCODER=${GCMAE_ENCODER:-runs/sweeps/mask_ratio-cpu-screen/trial_0/pretrain/checkpoints/encoder.pt}
 # shellcheck source=scripts/representation_rows.sh
 source scripts/representation_rows.sh
-[ -f "$GCMAE_ENCODER" ] || { echo "GCMAE_ENCODER: $GCMAE_ENCODER is missing (the mask-ratio screening writes it)" >&2; exit 2; }
+GCMAE_ENCODER=${GCMAE_ENCODER:-$(screening_encoder mask_ratio-cpu-screen mask_ratio 0.2 0)}
+[ -f "$GCMAE_ENCODER" ] || { echo "GCMAE_ENCODER: $GCMAE_ENCODER is missing" >&2; exit 2; }
 
 log "collect: $DATA (20 a task) and $DATA50 (50 of each probe task)"
 "${CLI[@]}" collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 --no-rgb --workers 2 --no-progress

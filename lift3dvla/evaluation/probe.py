@@ -110,22 +110,21 @@ def r2_score(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
         return np.where(sst > 1e-12 * len(y_true), 1 - sse / sst, np.nan)
 
 
-def ridge_probe(
+def ridge_predict(
     x_train: np.ndarray,
     y_train: np.ndarray,
     x_test: np.ndarray,
-    y_test: np.ndarray,
     groups: np.ndarray | None = None,
     alphas: tuple[float, ...] = RIDGE_ALPHAS,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Ridge regression fitted on the training rows, R^2 per target column on the test rows.
+    """Ridge regression fitted on the training rows, its predictions for the test rows.
 
     The penalty is chosen per target column among ``alphas`` on a held-out quarter of the training
     ``groups`` (episodes: neighbouring frames of one episode are near copies, so rows would leak), then
     refitted on all training rows. Per column, because one penalty for all of them is set by the
     columns the features cannot read: a goal no point shows wants a strong one, and the hand's R^2 pays
     for it (measured on a GC-MAE encoder: hand 0.89 with one penalty, 0.95 with its own).
-    -> (R^2 per column, chosen alpha per column).
+    -> (predictions (test rows, columns), chosen alpha per column).
     """
     x_train, x_test = _standardize(x_train, x_test)
     groups = np.arange(len(x_train)) if groups is None else np.asarray(groups)
@@ -140,7 +139,20 @@ def ridge_probe(
     fits = _ridge(x_train, y_train, alphas)
     weights = np.stack([fits[a][0][:, c] for c, a in enumerate(chosen)], 1)
     bias = np.array([fits[a][1][c] for c, a in enumerate(chosen)])
-    return r2_score(y_test, x_test @ weights + bias), np.asarray(alphas)[chosen]
+    return x_test @ weights + bias, np.asarray(alphas)[chosen]
+
+
+def ridge_probe(
+    x_train: np.ndarray,
+    y_train: np.ndarray,
+    x_test: np.ndarray,
+    y_test: np.ndarray,
+    groups: np.ndarray | None = None,
+    alphas: tuple[float, ...] = RIDGE_ALPHAS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``ridge_predict``'s R^2 per target column on the test rows -> (R^2 per column, chosen alpha per column)."""
+    predictions, chosen = ridge_predict(x_train, y_train, x_test, groups, alphas)
+    return r2_score(y_test, predictions), chosen
 
 
 @dataclass

@@ -71,6 +71,10 @@ done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE
         and t.params.get(param) == value and t.params.get("seed") == seed]
 if not done:  # an encoder.pt is written at every checkpoint, so a running trial's is not the trial's result
     sys.exit(f"{study}: no COMPLETE trial with {param}={value}, seed {seed} yet (scripts/results_ablations.sh runs it)")
-print(Path(done[-1].user_attrs["log_dir"]) / "pretrain" / "checkpoints" / "encoder.pt")
+encoder = Path(done[-1].user_attrs["log_dir"]) / "pretrain" / "checkpoints" / "encoder.pt"
+if not encoder.is_file():  # the study travels as a committed snapshot, the trials' runs/ do not
+    sys.exit(f"{study}: trial {done[-1].number} ({param}={value}, seed {seed}) is COMPLETE but {encoder} is not on "
+             "this machine: name another encoder file")
+print(encoder)
 PY
 }

@@ -8,7 +8,8 @@
 #      scored by 50 rollouts on evaluation seed 1, per seed; the fine-tuning reads 20 demonstrations of
 #      CONFIRM_TASK collected with RGB into runs/data/confirm-rgb (the components' RGB baseline needs
 #      images; the paper13 stores have none), the same seeds as paper13's;
-#   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with the table's stage-1 encoder.
+#   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with one stage-1 encoder, $ENCODER: by default the
+#      mask-ratio screening's COMPLETE trial at 0.6, seed 0 (the CPU preset's own mask ratio and seed).
 # The studies live in runs/sweeps/optuna.db; a snapshot of it, $RESULTS_OUT/optuna.db (SQLite's online backup,
 # taken after each study and whenever `SNAPSHOT_ONLY=1 bash scripts/results_ablations.sh` runs beside a sweep, which
 # also writes every study's report so far),
@@ -30,7 +31,6 @@ PYTHON=${PYTHON:-.venv/bin/python}
 DATA=${DATA_DIR:-runs/data/paper13}
 TASK=${CONFIRM_TASK:-shelf-place}
 VLA_TASKS=${VLA_TASKS:-button-press,drawer-open,reach,hand-insert}
-ENCODER=runs/gcmae-cpu/paper13/checkpoints/encoder.pt
 OUT=${RESULTS_OUT:-docs/results/ablations}
 FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
@@ -42,7 +42,8 @@ FINETUNE=(--set finetune.data.init_args.data_dir="$RGB_DATA" --set finetune.data
           --set finetune.trainer.enable_progress_bar=false)
 STORAGE_FILE=runs/sweeps/optuna.db
 SNAPSHOT=$OUT/optuna.db
-log() { echo "== $(date +%H:%M:%S) $*"; }
+# shellcheck source=scripts/representation_rows.sh
+source scripts/representation_rows.sh  # log, screening_encoder
 snapshot() {  # the storage as it is now into $SNAPSHOT (consistent while a sweep writes), unless a dry run
   [ -n "${DRY_RUN:-}" ] || [ ! -f "$STORAGE_FILE" ] && return
   mkdir -p "$OUT"
@@ -75,7 +76,7 @@ fi
 
 if [[ ,$LEVELS, == *,confirmation,* ]]; then
   log "collect 20 $TASK demonstrations with RGB into $RGB_DATA (done: nothing to do)"
-  "$PYTHON" -m lift3dvla.cli collect --tasks "$TASK" --episodes 20 --out "$RGB_DATA" --seed 0 --no-progress
+  [ -n "${DRY_RUN:-}" ] || "$PYTHON" -m lift3dvla.cli collect --tasks "$TASK" --episodes 20 --out "$RGB_DATA" --seed 0 --no-progress
 fi
 for level in ${LEVELS//,/ }; do
   for ablation in mask_ratio decoder_depth components; do
@@ -92,7 +93,8 @@ done
 
 if [[ ,$LEVELS, == *,confirmation,* ]]; then
   log "layers_stride"
-  [ -f "$ENCODER" ] || { echo "the stage-1 encoder $ENCODER is missing: run scripts/results_representation.sh first" >&2; exit 2; }
+  ENCODER=${ENCODER:-$(screening_encoder mask_ratio-cpu-screen mask_ratio 0.6 0)}
+  [ -f "$ENCODER" ] || { echo "ENCODER: the stage-1 encoder $ENCODER is missing" >&2; exit 2; }
   "${SWEEP[@]}" sweeps/layers_stride.yaml --set finetune.model.init_args.encoder_path="$ENCODER" \
     --set finetune.data.init_args.data_dir="$DATA" --set finetune.data.init_args.tasks="$VLA_TASKS" \
     --set finetune.trainer.enable_progress_bar=false

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 
 import numpy as np
 import pytest
 import torch
-from lightning.pytorch import Trainer
+from lightning.pytorch import Trainer, seed_everything
+from lightning.pytorch.loggers import CSVLogger
 
 from lift3dvla.cli import main as cli
 from lift3dvla.callbacks import FeatureProbe
@@ -147,6 +149,27 @@ def test_feature_probe_callback_logs_r2_each_validation(small_store_dir, small_s
     assert metrics["val/static_reference"] > 0 and (module.model.reference_shape != 0).any()
     with pytest.raises(ValueError, match="probe targets must be among"):
         FeatureProbe(targets=["elbow"])
+
+
+def test_feature_probe_logs_the_untrained_encoder_at_step_0_and_leaves_training_as_it_was(small_store_dir, small_store, tmp_path):
+    def fit(callbacks: list, name: str) -> GCMAE:
+        seed_everything(0)
+        module = GCMAE(encoder=tiny_encoder(), decoder_depth=1, reference_batches=1, reference_steps=10)
+        dm = GeometryDataModule(str(small_store_dir), "reach", batch_size=8, num_points=64, val_episodes=0.34, frame_gap=4)
+        trainer = Trainer(accelerator="cpu", max_steps=2, limit_val_batches=1, val_check_interval=2, logger=CSVLogger(tmp_path, name=name),
+                          enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                          callbacks=callbacks, default_root_dir=tmp_path)
+        trainer.fit(module, datamodule=dm)
+        return module
+
+    probe = FeatureProbe(targets=["hand"], stride=4)
+    probed, bare = fit([probe], "probed"), fit([], "bare")
+    assert all(torch.equal(a, b) for a, b in zip(probed.state_dict().values(), bare.state_dict().values()))
+    untrained = run_probe(tiny_encoder(), [small_store], ["hand"], val_episodes=0.34, seed=0, stride=4)
+    assert probe.start.mean("mean", "hand") == untrained.mean("mean", "hand") != probe.last.mean("mean", "hand")
+    with open(tmp_path / "probed" / "version_0" / "metrics.csv") as f:
+        logged = [(int(row["step"]), float(row["probe/mean/hand"])) for row in csv.DictReader(f) if row.get("probe/mean/hand")]
+    assert logged[0] == (0, pytest.approx(untrained.mean("mean", "hand"))) and logged[-1][0] > 0
 
 
 def test_feature_probe_is_off_with_a_warning_on_stores_without_env_state(small_store, tmp_path):

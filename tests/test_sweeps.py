@@ -654,8 +654,10 @@ def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
 # --- the report's intervals and ordering statements ------------------------------------------------
 
 
-def _measured_study(values: dict[str, list[float]], paper: dict, direction: str = "maximize") -> optuna.Study:
-    """An in-memory study as the runner leaves it: one trial per (point, seed) with the given values."""
+def _measured_study(values: dict[str, list[float]], paper: dict, direction: str = "maximize",
+                    starts: list[float] | None = None) -> optuna.Study:
+    """An in-memory study as the runner leaves it: one trial per (point, seed) with the given values
+    (and, with ``starts``, seed i's objective at step 0 as the runner records it)."""
     study = optuna.create_study(study_name="measured", direction=direction)
     study.set_user_attr("paper", paper)
     study.set_user_attr("definition", {"metric": "rollout/success_mean", "space": []})
@@ -664,9 +666,43 @@ def _measured_study(values: dict[str, list[float]], paper: dict, direction: str 
                      "seed": optuna.distributions.CategoricalDistribution(list(range(10)))}
     for label, seeds in values.items():
         for seed, value in enumerate(seeds):
-            study.add_trial(optuna.trial.create_trial(params={"point": label, "seed": seed}, distributions=distributions,
-                                                      value=value, user_attrs={"point": label, "seed": seed}))
+            metrics = {"rollout/success_mean": value} | ({"rollout/success_mean@step0": starts[seed]} if starts else {})
+            study.add_trial(optuna.trial.create_trial(params={"point": label, "seed": seed}, distributions=distributions, value=value,
+                                                      user_attrs={"point": label, "seed": seed, "metrics": {"pretrain": metrics}}))
     return study
+
+
+def test_scalars_keep_a_value_logged_at_step_0_beside_the_last(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    from lift3dvla.sweeps.stages import scalars
+
+    writer = SummaryWriter(str(tmp_path))
+    for step, value in ((0, 0.5), (200, 0.7), (400, 0.8)):
+        writer.add_scalar("probe/mean/object", value, step)
+    writer.add_scalar("val/loss", 1.0, 0)  # logged once: its only value is its last
+    writer.add_scalar("train/loss", 2.0, 9)
+    writer.add_scalar("train/loss", 1.5, 19)
+    writer.close()
+    assert scalars(tmp_path) == pytest.approx({"probe/mean/object": 0.8, "probe/mean/object@step0": 0.5, "val/loss": 1.0, "train/loss": 1.5})
+
+
+def test_the_report_gives_each_points_gain_over_its_start_paired_by_seed():
+    from lift3dvla.sweeps.report import format_table, ordering_statements, summarize
+
+    # Seed 0 starts highest: the values' spread over seeds is mostly the start's, the gains' much smaller.
+    study = _measured_study({"0.2": [0.85, 0.82, 0.80], "0.6": [0.81, 0.79, 0.78]}, {"0.6": "best"}, starts=[0.80, 0.78, 0.75])
+    rows = {r["point"]: r for r in summarize(study)}
+    assert rows["0.2"]["start"] == pytest.approx(0.7767, abs=1e-4) and rows["0.2"]["gain"] == pytest.approx(0.0467, abs=1e-4)
+    assert rows["0.2"]["gain_low"] > 0 > rows["0.6"]["gain_low"]  # 0.2 gains 0.05, 0.04, 0.05; 0.6 gains 0.01, 0.01, 0.03
+    assert rows["0.2"]["ci_low"] < rows["0.6"]["mean"]  # over seeds alone 0.2's interval holds 0.6's mean
+    text = "\n".join(ordering_statements(list(rows.values())))
+    assert "our best point against the start (the objective at step 0, before training): +0.047 [" in text, text
+    assert "by more than the interval: 0.2\n" in text + "\n", text
+    assert "gain_low" in format_table(list(rows.values()))
+    without = summarize(_measured_study({"0.2": [0.85]}, {}))
+    assert without[0]["start"] == "" and "gain" not in format_table(without)
+    assert "start" not in "\n".join(ordering_statements(without))
 
 
 def test_each_point_gets_the_t_interval_of_its_seeds():

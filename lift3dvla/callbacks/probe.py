@@ -1,9 +1,11 @@
-"""Log a linear probe of the encoder's features at every validation (``lift3dvla.evaluation.probe``)."""
+"""Log a linear probe of the encoder's features at the start of training and at every validation
+(``lift3dvla.evaluation.probe``)."""
 
 from __future__ import annotations
 
 import logging
 
+import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_warn
 
@@ -19,6 +21,8 @@ class FeatureProbe(Callback):
     ridge regression from the frozen features of ``pl_module.encoder`` to the target positions,
     fitted on training episodes, scored on the held-out ones of the DataModule's own split (the
     episodes validation uses). A sweep can take one as its objective (e.g. ``probe/mean/object``).
+    The same probe of the weights training starts from is logged at step 0 (not on a resumed fit), so
+    each curve starts at what the untrained encoder reads: the reference pretraining has to beat.
 
     Args:
         tasks: the tasks probed, each on its own store (None: the first ``max_tasks`` of the
@@ -45,6 +49,7 @@ class FeatureProbe(Callback):
         self.targets = check_targets(list(targets))
         self.max_tasks, self.stride, self.max_episodes = max_tasks, stride, max_episodes
         self.stores: list[DemoStore] = []
+        self.start: ProbeResult | None = None  # the probe at step 0
         self.last: ProbeResult | None = None
 
     def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
@@ -62,13 +67,26 @@ class FeatureProbe(Callback):
             rank_zero_warn(f"FeatureProbe is off: {error}")
             self.stores = []
 
+    def _probe(self, trainer: Trainer, pl_module: LightningModule) -> tuple[ProbeResult, dict[str, float]]:
+        datamodule = trainer.datamodule
+        result = run_probe(
+            pl_module.encoder, self.stores, self.targets, datamodule.val_episodes, datamodule.seed, self.stride, self.max_episodes
+        )
+        metrics = {f"probe/{feature}/{target}": value for feature, row in result.summary().items() for target, value in row.items()}
+        log.info("feature probe at step %d: %s", trainer.global_step, ", ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
+        return result, metrics
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if not self.stores or trainer.global_step > 0 or not trainer.is_global_zero:
+            return
+        device = pl_module.device
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):  # training draws as without it
+            self.start, metrics = self._probe(trainer, pl_module)
+        for logger in trainer.loggers:
+            logger.log_metrics(metrics, step=0)
+
     def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if trainer.sanity_checking or not self.stores:
             return
-        datamodule = trainer.datamodule
-        self.last = run_probe(
-            pl_module.encoder, self.stores, self.targets, datamodule.val_episodes, datamodule.seed, self.stride, self.max_episodes
-        )
-        metrics = {f"probe/{feature}/{target}": value for feature, row in self.last.summary().items() for target, value in row.items()}
+        self.last, metrics = self._probe(trainer, pl_module)
         pl_module.log_dict(metrics, sync_dist=True)
-        log.info("feature probe: %s", ", ".join(f"{k}={v:.3f}" for k, v in metrics.items()))

@@ -1,8 +1,10 @@
 """A finished (or running) sweep as one row per grid point: mean, std and 95% interval of the objective
 across seeds, beside the paper's number for that point (from the sweep file's ``paper`` mapping, in
 %); for rollout trials also the pooled success rate of every seed's rollouts with its Wilson 95%
-interval; and whether the paper's ordering of the points holds, stated from those intervals. A
-two-level sweep's studies say their level, and the confirmation why each point was chosen."""
+interval; where the trials logged the objective at step 0 too (a screening's probe of the untrained
+encoder), that start and each point's gain over it (paired per seed, with its interval); and whether
+the paper's ordering of the points holds, stated from those intervals. A two-level sweep's studies say
+their level, and the confirmation why each point was chosen."""
 
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from lift3dvla.evaluation.intervals import wilson_interval
 from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, paper_numbers, point_label
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
-           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen")
+           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen", "start", "gain", "gain_low", "gain_high")
 # The intervals a statement can compare points by: (value, low, high, count) columns of a row.
 OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 
@@ -56,6 +58,27 @@ def rollout_interval(trials: list[optuna.trial.FrozenTrial]) -> dict:
     return {"successes": successes, "episodes": episodes, "rate": successes / episodes, "wilson_low": low, "wilson_high": high}
 
 
+def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
+    """The objective at step 0 (``<metric>@step0`` in a stage's recorded metrics), mean over the complete
+    trials that logged it, and their gain over it: mean and t interval of (value - start), per seed, so
+    the seeds' different starting weights cancel. Empty cells where no trial logged a start."""
+    from lift3dvla.sweeps.stages import AT_START
+
+    pairs = []
+    for t in trials:
+        if t.state != TrialState.COMPLETE:
+            continue
+        stages = [m for m in t.user_attrs.get("metrics", {}).values() if metric in m]
+        if stages and metric + AT_START in stages[-1]:
+            pairs.append((stages[-1][metric + AT_START], t.value))
+    if not pairs:
+        return {"start": "", "gain": "", "gain_low": "", "gain_high": ""}
+    gains = [value - start for start, value in pairs]
+    interval = seed_interval(gains)
+    return {"start": statistics.fmean(s for s, _ in pairs), "gain": statistics.fmean(gains),
+            "gain_low": interval[0] if interval else "", "gain_high": interval[1] if interval else ""}
+
+
 def summarize(study: optuna.Study) -> list[dict]:
     """One row per point, in the sweep's grid order (then any other sampled points)."""
     definition = study.user_attrs.get("definition", {})
@@ -83,6 +106,7 @@ def summarize(study: optuna.Study) -> list[dict]:
             "paper": paper.get(label, ""), "pruned": sum(t.state == TrialState.PRUNED for t in trials[label]),
             "failed": sum(t.state == TrialState.FAIL for t in trials[label]), "metric": definition.get("metric", ""),
             **rollout_interval(trials[label]), "level": definition.get("level", ""), "chosen": ", ".join(chosen.get(label, [])),
+            **start_gain(trials[label], definition.get("metric", "")),
         })
     return rows
 
@@ -127,6 +151,11 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     numeric = paper_numbers(papers)
     by_label = {r["point"]: r for r in measured}
     statements = [f"our best point: {_point(ours, over)}"]
+    if over == "seeds" and ours["gain"] != "":
+        interval = f" [{ours['gain_low']:+.3f}, {ours['gain_high']:+.3f}]" if ours["gain_low"] != "" else " (one seed, no interval)"
+        beats = [r["point"] for r in measured if r["gain_low"] != "" and (r["gain_low"] > 0 if maximize else r["gain_high"] < 0)]
+        statements.append(f"our best point against the start (the objective at step 0, before training): {ours['gain']:+.3f}"
+                          f"{interval}; points better than their start by more than the interval: {', '.join(beats) or 'none'}")
     paper_point = paper_best(papers)
     if paper_point is None:
         return statements + ["the paper gives no number for a measured point: no ordering to check"]
@@ -169,6 +198,8 @@ def format_table(rows: list[dict]) -> str:
         shown += ("successes", "episodes", "rate", "wilson_low", "wilson_high")
     if any(r["chosen"] for r in rows):
         shown += ("chosen",)
+    if any(r["start"] != "" for r in rows):
+        shown += ("start", "gain", "gain_low", "gain_high")
     table = [shown] + [tuple(cell(c, r[c]) for c in shown) for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(shown))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in table)

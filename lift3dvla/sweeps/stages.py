@@ -151,12 +151,23 @@ def run_stage(stage: str, args: list[str], log: Path, storage: str) -> None:
         raise StageFailed(stage, code, log)
 
 
+AT_START = "@step0"  # suffix of a scalar's value at step 0, before any training (``scalars``)
+
+
 def scalars(log_dir: Path) -> dict[str, float]:
-    """The last value of every TensorBoard scalar under ``log_dir``."""
+    """The last value of every TensorBoard scalar under ``log_dir``; for a scalar logged at step 0 and
+    again later, also its step-0 value as ``<tag>@step0`` (e.g. the FeatureProbe's untrained encoder:
+    the start the report measures a trial's gain from)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(log_dir), size_guidance={"scalars": 0}).Reload()
-    return {tag: float(events.Scalars(tag)[-1].value) for tag in events.Tags()["scalars"]}
+    values = {}
+    for tag in events.Tags()["scalars"]:
+        logged = events.Scalars(tag)
+        values[tag] = float(logged[-1].value)
+        if len(logged) > 1 and logged[0].step == 0:
+            values[tag + AT_START] = float(logged[0].value)
+    return values
 
 
 def eval_metrics(path: Path) -> dict[str, float]:

@@ -700,8 +700,9 @@ def test_the_report_gives_each_points_gain_over_its_start_paired_by_seed():
     assert "our best point against the start (the objective at step 0, before training): +0.047 [" in text, text
     assert "by more than the interval: 0.2\n" in text + "\n", text
     assert "gain_low" in format_table(list(rows.values()))
+    assert rows["0.2"]["n_start"] == 3
     without = summarize(_measured_study({"0.2": [0.85]}, {}))
-    assert without[0]["start"] == "" and "gain" not in format_table(without)
+    assert without[0]["start"] == "" and without[0]["n_start"] == 0 and "gain" not in format_table(without)
     assert "start" not in "\n".join(ordering_statements(without))
 
 

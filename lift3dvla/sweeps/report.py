@@ -21,7 +21,7 @@ from lift3dvla.evaluation.intervals import wilson_interval
 from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, paper_numbers, point_label
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
-           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen", "start", "gain", "gain_low", "gain_high")
+           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen", "n_start", "start", "gain", "gain_low", "gain_high")
 # The intervals a statement can compare points by: (value, low, high, count) columns of a row.
 OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 
@@ -61,7 +61,8 @@ def rollout_interval(trials: list[optuna.trial.FrozenTrial]) -> dict:
 def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
     """The objective at step 0 (``<metric>@step0`` in a stage's recorded metrics), mean over the complete
     trials that logged it, and their gain over it: mean and t interval of (value - start), per seed, so
-    the seeds' different starting weights cancel. Empty cells where no trial logged a start."""
+    the seeds' different starting weights cancel; ``n_start`` counts them (trials run before their
+    fits logged a start have none). Empty cells where no trial logged a start."""
     from lift3dvla.sweeps.stages import AT_START
 
     pairs = []
@@ -72,10 +73,10 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
         if stages and metric + AT_START in stages[-1]:
             pairs.append((stages[-1][metric + AT_START], t.value))
     if not pairs:
-        return {"start": "", "gain": "", "gain_low": "", "gain_high": ""}
+        return {"n_start": 0, "start": "", "gain": "", "gain_low": "", "gain_high": ""}
     gains = [value - start for start, value in pairs]
     interval = seed_interval(gains)
-    return {"start": statistics.fmean(s for s, _ in pairs), "gain": statistics.fmean(gains),
+    return {"n_start": len(pairs), "start": statistics.fmean(s for s, _ in pairs), "gain": statistics.fmean(gains),
             "gain_low": interval[0] if interval else "", "gain_high": interval[1] if interval else ""}
 
 
@@ -199,7 +200,7 @@ def format_table(rows: list[dict]) -> str:
     if any(r["chosen"] for r in rows):
         shown += ("chosen",)
     if any(r["start"] != "" for r in rows):
-        shown += ("start", "gain", "gain_low", "gain_high")
+        shown += ("n_start", "start", "gain", "gain_low", "gain_high")
     table = [shown] + [tuple(cell(c, r[c]) for c in shown) for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(shown))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in table)

@@ -482,6 +482,18 @@ def test_a_sweep_whose_trials_all_fail_exits_1_and_names_them(small_store_dir, t
     assert "this run: 2 completed, 0 pruned, 0 failed" in capsys.readouterr().out
 
 
+def test_a_trial_whose_objective_is_not_a_number_fails_saying_so(small_store_dir, tmp_path, capsys, monkeypatch):
+    """Optuna refuses a NaN value; the trial must then fail at once, not stay RUNNING until it goes stale."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages",
+                        lambda sweep, point, seed, *, metrics, **_: metrics.update(pretrain={"val/loss": float("nan")}))
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert sweep_main([str(tiny_sweep(tmp_path, small_store_dir, "nan")), "--storage", url]) == 1
+    trials = trials_of("nan-cpu", url)
+    assert [t.state for t in trials] == [TrialState.FAIL] * 2
+    assert trials[0].user_attrs["error"].startswith("the objective 'val/loss' is nan")
+    assert "this run: 0 completed, 0 pruned, 2 failed" in capsys.readouterr().out
+
 def _passes(sweep, point, seed, *, metrics, **_):
     metrics["pretrain"] = {"val/loss": point.params["mask_ratio"]}
 
@@ -908,6 +920,28 @@ def test_two_levels_run_in_order_and_the_report_shows_each(small_store_dir, tmp_
 
     rows = {r["point"]: r for r in csv.DictReader(out_csv.open())}
     assert rows["0.4"]["successes"] == "18" and rows["0.4"]["episodes"] == "20" and rows["0.4"]["level"] == "confirmation"
+
+
+def test_a_confirmation_fine_tunes_the_encoder_its_screening_pretrained(small_store_dir, tmp_path, monkeypatch, stages_in_process):
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
+    path = two_level_sweep(tmp_path, small_store_dir, "handover",  # reach's object does not move: the hand's R^2
+                           screening={"objective": {"metric": "probe/mean/hand", "direction": "maximize"}}, confirmation={
+        "objective": {"metric": "rollout/success_mean"}, "evaluate": {"episodes": 1, "max_steps": 5, "workers": 0}})
+    assert sweep_main([str(path), "--level", "screening", "--points", "0.5"]) == 0
+    screened = {t.params["seed"]: t for t in trials_of("handover-cpu-screen", url)}
+    (Path(screened[1].user_attrs["log_dir"]) / "pretrain/checkpoints/encoder.pt").unlink()  # as on a machine without seed 1's runs/
+    assert sweep_main([str(path), "--level", "confirmation", "--points", "0.5"]) == 0
+    confirmed = {t.params["seed"]: t for t in trials_of("handover-cpu-confirm", url)}
+    assert all(t.state == TrialState.COMPLETE for t in confirmed.values())
+    handed = confirmed[0]
+    assert handed.user_attrs["stage_reused_from"] == {"pretrain": f"handover-cpu-screen trial {screened[0].number}"}
+    assert handed.user_attrs["metrics"]["pretrain"] == screened[0].user_attrs["metrics"]["pretrain"]
+    encoder = Path(screened[0].user_attrs["log_dir"]) / "pretrain/checkpoints/encoder.pt"
+    assert f"--model.init_args.encoder_path={encoder}" in handed.user_attrs["config"]["finetune"]
+    assert not (Path(handed.user_attrs["log_dir"]) / "pretrain").exists() and (Path(handed.user_attrs["log_dir"]) / "finetune").is_dir()
+    ran = confirmed[1]  # its screening encoder is gone: pretrained again
+    assert "stage_reused_from" not in ran.user_attrs and (Path(ran.user_attrs["log_dir"]) / "pretrain/checkpoints/encoder.pt").is_file()
 
 
 def _rollout_study(rollouts: dict[str, list[tuple[int, int]]], paper: dict) -> optuna.Study:

@@ -10,6 +10,10 @@ A cell that computes what a COMPLETE trial of any study in the storage already c
 ``reuse_key``: stages, config files by content, the overrides that change them, seed) is recorded
 from that trial without running (``reused_from`` names it): the ablations' grids share the preset's
 point (mask ratio 0.6 = decoder depth 4 = the full objective), three GC-MAE fits a seed otherwise.
+Likewise a point's first stage, when it is ``pretrain`` and a COMPLETE trial ran that stage alone
+with the same inputs (``stage_key``: a screening trial) and its ``encoder.pt`` is on this machine, is
+taken from that trial (``stage_reused_from``): a confirmation fine-tunes the encoders its screening
+pretrained (GC-MAE fits are deterministic for a seed) instead of pretraining each point again.
 """
 
 from __future__ import annotations
@@ -17,11 +21,12 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import shutil
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import optuna
@@ -56,6 +61,13 @@ def reuse_key(sweep: Sweep, point: Point, seed: int) -> str:
     if "evaluate" in point.stages:
         key["evaluate"] = json.dumps(eval_options(sweep, point), sort_keys=True, default=str)
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+def stage_key(sweep: Sweep, point: Point, seed: int, stage: str) -> str:
+    """What the point's first stage computes (its inputs are its configs, overrides and seed alone): the
+    ``reuse_key`` of that stage as a point of its own, so a trial that ran only it (a screening's
+    pretraining) has this key as its ``reuse_key``."""
+    return reuse_key(sweep, replace(point, stages=(stage,)), seed)
 
 
 @dataclass
@@ -146,6 +158,22 @@ class Run:
                     return summary.study_name, done
         return None
 
+    def _stage_donor(self, point: Point, seed: int, stage: str) -> tuple[Path, dict[str, float], list[str], str] | None:
+        """A COMPLETE trial of any study that ran the point's first stage alone with its inputs, its
+        encoder export on this machine: (its stage log directory, metrics, command, "<study> trial <n>")."""
+        if point.stages[0] != stage or len(point.stages) == 1:  # a one-stage point: the whole trial is reused
+            return None
+        key = stage_key(self.sweep, point, seed, stage)
+        for summary in optuna.get_all_study_summaries(self.storage, include_best_trial=False):
+            study_id = self.storage.get_study_id_from_name(summary.study_name)
+            for done in self.storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,)):
+                log_dir = Path(done.user_attrs.get("log_dir", "")) / stage
+                if (done.user_attrs.get("reuse_key") == key and stage in done.user_attrs.get("metrics", {})
+                        and (log_dir / "checkpoints" / "encoder.pt").is_file()):
+                    return (log_dir, done.user_attrs["metrics"][stage], done.user_attrs.get("config", {}).get(stage, []),
+                            f"{summary.study_name} trial {done.number}")
+        return None
+
     def worker(self, name: str) -> None:
         beat = self.storage.heartbeat_interval
         while self._take_budget():
@@ -180,18 +208,33 @@ class Run:
                 info.update(reused_from=f"{study_name} trial {done.number}", log_dir=done.user_attrs.get("log_dir", ""))
                 log.info("%s: computed already by %s trial %d; recorded from it", prefix, study_name, done.number)
             else:
+                stage_donors = {}
+
+                def reuse(stage: str) -> tuple[Path, dict[str, float], list[str]] | None:
+                    donor = self._stage_donor(point, seed, stage)
+                    if donor is None:
+                        return None
+                    *handed, stage_donors[stage] = donor
+                    info["stage_reused_from"] = stage_donors
+                    log.info("%s: %s computed already by %s; its encoder is used", prefix, stage, stage_donors[stage])
+                    return tuple(handed)
+
                 run_trial_stages(self.sweep, point, seed, save_dir=self.save_dir, trial=trial.number, trial_id=trial._trial_id,
                                  storage=self.storage_url, metrics=metrics, commands=commands,
-                                 on_stage=lambda stage: log.info("%s: %s", prefix, stage))
+                                 on_stage=lambda stage: log.info("%s: %s", prefix, stage), reuse=reuse)
             value = next((m[self.sweep.metric] for m in reversed(list(metrics.values())) if self.sweep.metric in m), None)
             if value is None:
                 raise RuntimeError(f"no stage logged the objective {self.sweep.metric!r}; logged: "
                                    f"{sorted({k for m in metrics.values() for k in m})}")
+            if not math.isfinite(value):  # Optuna refuses it, which would leave the trial RUNNING until it goes stale
+                raise RuntimeError(f"the objective {self.sweep.metric!r} is {value}: e.g. a probe target that does not "
+                                   "move in the held-out episodes has no R^2")
             state = TrialState.COMPLETE
             rollouts = metrics.get("evaluate", {})
             if "eval/episodes" in rollouts:  # pooled over seeds by the report (Wilson interval)
                 info.update(successes=int(rollouts["eval/successes"]), episodes=int(rollouts["eval/episodes"]))
         except Exception as error:  # a failed trial is recorded and the study goes on
+            value = None  # a failed or pruned trial has no value (Optuna refuses one)
             pruned = self.storage.get_trial_user_attrs(trial._trial_id).get("pruned_at_epoch")
             state = TrialState.PRUNED if isinstance(error, StageFailed) and pruned is not None else TrialState.FAIL
             info["error"] = f"pruned at epoch {pruned}" if state == TrialState.PRUNED else str(error)

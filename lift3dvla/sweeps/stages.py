@@ -182,13 +182,19 @@ def eval_metrics(path: Path) -> dict[str, float]:
 
 def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, trial: int, trial_id: int,
                      storage: str, metrics: dict[str, dict[str, float]], commands: dict[str, list[str]],
-                     on_stage: Callable[[str], None] = lambda stage: None) -> None:
+                     on_stage: Callable[[str], None] = lambda stage: None,
+                     reuse: Callable[[str], tuple[Path, dict[str, float], list[str]] | None] = lambda stage: None) -> None:
     """Run the point's stages in order, filling in each stage's metrics and command as it goes (so a
-    failed trial still records what it ran)."""
+    failed trial still records what it ran). ``reuse(stage)`` may hand over a pretrain stage another
+    trial ran with the same inputs: (its log directory, its metrics, its command); it is then not run."""
     trial_dir = save_dir / f"trial_{trial}"
     encoder = ckpt = None
     for stage in point.stages:
         on_stage(stage)
+        if stage == "pretrain" and (donor := reuse(stage)) is not None:
+            log_dir, metrics[stage], commands[stage] = donor
+            encoder = str(log_dir / "checkpoints" / "encoder.pt")
+            continue
         log_dir = trial_dir / stage
         if stage == "evaluate":
             out = trial_dir / "eval.json"

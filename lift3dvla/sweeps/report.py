@@ -21,7 +21,8 @@ from lift3dvla.evaluation.intervals import wilson_interval
 from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, paper_numbers, point_label
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
-           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen", "n_start", "start", "gain", "gain_low", "gain_high")
+           "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen",
+           "n_start", "start", "gain", "gain_low", "gain_high")
 # The intervals a statement can compare points by: (value, low, high, count) columns of a row.
 OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 

@@ -145,33 +145,30 @@ class Run:
                            "reuse_key": reuse_key(self.sweep, point, seed)}.items():
             trial.set_user_attr(key, value)
 
+    def _complete_trials(self, key: str):
+        """(study name, trial) of every COMPLETE trial in the storage whose ``reuse_key`` is ``key``."""
+        for summary in optuna.get_all_study_summaries(self.storage, include_best_trial=False):
+            study_id = self.storage.get_study_id_from_name(summary.study_name)
+            for done in self.storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,)):
+                if done.user_attrs.get("reuse_key") == key:
+                    yield summary.study_name, done
+
     def _completed_elsewhere(self, key: str) -> tuple[str, optuna.trial.FrozenTrial] | None:
         """A COMPLETE trial with this ``reuse_key`` that logged this sweep's objective, in any study of the
         storage (this one's own cells are never run twice anyway), with its study's name."""
-        for summary in optuna.get_all_study_summaries(self.storage, include_best_trial=False):
-            if summary.study_name == self.study.study_name:
-                continue
-            study_id = self.storage.get_study_id_from_name(summary.study_name)
-            for done in self.storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,)):
-                logged = done.user_attrs.get("metrics", {})
-                if done.user_attrs.get("reuse_key") == key and any(self.sweep.metric in m for m in logged.values()):
-                    return summary.study_name, done
-        return None
+        return next(((name, done) for name, done in self._complete_trials(key) if name != self.study.study_name
+                     and any(self.sweep.metric in m for m in done.user_attrs.get("metrics", {}).values())), None)
 
     def _stage_donor(self, point: Point, seed: int, stage: str) -> tuple[Path, dict[str, float], list[str], str] | None:
         """A COMPLETE trial of any study that ran the point's first stage alone with its inputs, its
         encoder export on this machine: (its stage log directory, metrics, command, "<study> trial <n>")."""
         if point.stages[0] != stage or len(point.stages) == 1:  # a one-stage point: the whole trial is reused
             return None
-        key = stage_key(self.sweep, point, seed, stage)
-        for summary in optuna.get_all_study_summaries(self.storage, include_best_trial=False):
-            study_id = self.storage.get_study_id_from_name(summary.study_name)
-            for done in self.storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.COMPLETE,)):
-                log_dir = Path(done.user_attrs.get("log_dir", "")) / stage
-                if (done.user_attrs.get("reuse_key") == key and stage in done.user_attrs.get("metrics", {})
-                        and (log_dir / "checkpoints" / "encoder.pt").is_file()):
-                    return (log_dir, done.user_attrs["metrics"][stage], done.user_attrs.get("config", {}).get(stage, []),
-                            f"{summary.study_name} trial {done.number}")
+        for name, done in self._complete_trials(stage_key(self.sweep, point, seed, stage)):
+            log_dir = Path(done.user_attrs.get("log_dir", "")) / stage
+            if stage in done.user_attrs.get("metrics", {}) and (log_dir / "checkpoints" / "encoder.pt").is_file():
+                command = done.user_attrs.get("config", {}).get(stage, [])
+                return log_dir, done.user_attrs["metrics"][stage], command, f"{name} trial {done.number}"
         return None
 
     def worker(self, name: str) -> None:

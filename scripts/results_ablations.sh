@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The ablations of issue #19 on their full grids with 3 seeds, CPU presets, resumable (each `lift3dvla
 # sweep` resumes its study; rerun this script after an interruption):
+#   0. the paper13 stores (20 demonstrations a task, no RGB) into runs/data/paper13 unless DATA_DIR names others;
 #   1. screening of mask_ratio, decoder_depth and components: CPU-preset GC-MAE on the paper13 stores,
 #      scored by the feature probe (one GC-MAE fit a trial, ~25 min in bf16 on 2 cores; 45 trials);
 #   2. their confirmations: the screening's best point, the paper's and the grid's ends, each pretrained,
@@ -24,6 +25,8 @@
 #   LEVELS=screening bash scripts/results_ablations.sh    # the screenings only
 #   SEEDS=0 LEVELS=screening bash scripts/results_ablations.sh  # seed 0 of every point first: each grid's
 #                                         # shape hours sooner; SEEDS=1,2 later fills in the rest
+#   ABLATIONS="components decoder_depth" bash scripts/results_ablations.sh  # some GC-MAE grids, in this order
+#   ABLATIONS=decoder_depth POINTS=16 SEEDS=0 LEVELS=screening bash scripts/results_ablations.sh  # one cell
 #   DRY_RUN=1 bash scripts/results_ablations.sh           # check every study and print its trials
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -34,7 +37,14 @@ VLA_TASKS=${VLA_TASKS:-button-press,drawer-open,reach,hand-insert}
 OUT=${RESULTS_OUT:-docs/results/ablations}
 FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
-SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"})
+ABLATIONS=${ABLATIONS:-mask_ratio decoder_depth components}
+for ablation in $ABLATIONS; do  # before any work
+  case $ablation in mask_ratio|decoder_depth|components) ;;
+    *) echo "ABLATIONS: '$ablation' is not one of mask_ratio, decoder_depth, components" >&2; exit 2 ;;
+  esac
+done
+SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
+       ${POINTS:+--points "$POINTS"})
 REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage sqlite:///runs/sweeps/optuna.db)
 QUIET=(--set pretrain.trainer.enable_progress_bar=false)
 RGB_DATA=runs/data/confirm-rgb
@@ -74,12 +84,17 @@ if [ ! -f "$STORAGE_FILE" ] && [ -f "$SNAPSHOT" ]; then
   cp "$SNAPSHOT" "$STORAGE_FILE"
 fi
 
+if [ -z "${DATA_DIR:-}" ]; then  # the default stores: collected here (resumable; done: nothing to do)
+  log "collect 20 demonstrations of each paper13 task, without RGB, into $DATA"
+  [ -n "${DRY_RUN:-}" ] || "$PYTHON" -m lift3dvla.cli collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 \
+    --no-rgb --workers 2 --no-progress
+fi
 if [[ ,$LEVELS, == *,confirmation,* ]]; then
   log "collect 20 $TASK demonstrations with RGB into $RGB_DATA (done: nothing to do)"
   [ -n "${DRY_RUN:-}" ] || "$PYTHON" -m lift3dvla.cli collect --tasks "$TASK" --episodes 20 --out "$RGB_DATA" --seed 0 --no-progress
 fi
 for level in ${LEVELS//,/ }; do
-  for ablation in mask_ratio decoder_depth components; do
+  for ablation in $ABLATIONS; do
     log "$ablation: $level"
     if [ "$level" = screening ]; then
       "${SWEEP[@]}" "sweeps/$ablation.yaml" --level screening --set pretrain.data.init_args.data_dir="$DATA" "${QUIET[@]}"

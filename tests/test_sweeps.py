@@ -743,6 +743,19 @@ def test_ordering_statements_say_whether_the_papers_ordering_holds(ours, expect)
         assert phrase in text, text
 
 
+def test_a_paper_point_not_measured_yet_is_named_not_replaced_by_a_measured_one():
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    paper = {"1": 84.3, "2": 86.1, "4": 86.6, "16": 87.2}
+    rows = summarize(_measured_study({"1": [0.80, 0.81, 0.82], "2": [0.70, 0.71, 0.72]}, paper))
+    assert [(r["point"], r["n_seeds"], r["paper"]) for r in rows] == [("1", 3, 84.3), ("2", 3, 86.1), ("4", 0, 86.6), ("16", 0, 87.2)]
+    text = "\n".join(ordering_statements(rows))
+    assert "the paper's best point 16 has no completed trial yet" in text and "point 2 " not in text, text
+    rows = summarize(_measured_study({"16": [0.80, 0.81, 0.82], "2": [0.70, 0.71, 0.72]}, paper))
+    text = "\n".join(ordering_statements(rows))
+    assert "is our best too" in text and "the paper's worst point 1 has no completed trial yet" in text, text
+
+
 def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     from lift3dvla.sweeps.report import ordering_statements, summarize
 

@@ -82,7 +82,8 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
 
 
 def summarize(study: optuna.Study) -> list[dict]:
-    """One row per point, in the sweep's grid order (then any other sampled points)."""
+    """One row per point with trials or a number in the paper (``n_seeds`` 0 until one completes), in the
+    sweep's grid order (then any other sampled points)."""
     definition = study.user_attrs.get("definition", {})
     paper = study.user_attrs.get("paper", {})
     chosen = study.user_attrs.get("chosen", {})
@@ -94,10 +95,13 @@ def summarize(study: optuna.Study) -> list[dict]:
         if label is not None:
             trials.setdefault(label, []).append(t)
             params.setdefault(label, {k: v for k, v in t.params.items() if k != "seed"})
-    labels = [point_label(p) for p in grid_params(grid)]
-    order = [p for p in labels if p in trials] + [p for p in trials if p not in labels]
+    grid_points = {point_label(p): p for p in grid_params(grid)}
+    order = [p for p in grid_points if p in trials or p in paper] + [p for p in trials if p not in grid_points]
+    order += [p for p in paper if p not in order]
     rows = []
     for label in order:
+        trials.setdefault(label, [])
+        params.setdefault(label, grid_points.get(label, {}))
         values = [t.value for t in trials[label] if t.state == TrialState.COMPLETE]
         interval = seed_interval(values)
         rows.append({
@@ -127,6 +131,10 @@ def _point(row: dict, over: str = "seeds") -> str:
     return f"{row['point']} ({row[value]:.3f}{interval})"
 
 
+def _measure(over: str) -> str:
+    return "completed trial" if over == "seeds" else "recorded rollouts"
+
+
 def _compare(better: dict, worse: dict, maximize: bool, over: str = "seeds") -> str:
     """Whether ``better`` beats ``worse`` by more than their intervals (they do not overlap): "holds",
     "reversed" or "not resolved"."""
@@ -141,15 +149,16 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals
     (``over``: "seeds", the t interval of the mean over seeds, or "rollouts", the Wilson interval of
     the pooled rollouts): the paper's best point against ours, and the paper's best against its worst
-    (where it gives numbers). The paper's numbers are success rates: higher is better whatever our
-    objective's direction. A point whose paper entry is text ("best") is its best point."""
+    (where it gives numbers), each over the paper's whole mapping: a paper point not measured yet is
+    named as such, never replaced by the best measured one. The paper's numbers are success rates: higher
+    is better whatever our objective's direction. A point whose paper entry is text ("best") is its best point."""
     _, _, _, count = OVER[over]
     measured = [r for r in rows if r[count]]
     if not measured:
         return ["no point has a completed trial yet" if over == "seeds" else "no point has recorded rollouts"]
     maximize = direction == "maximize"
     ours = best_row(measured, direction, over)
-    papers = {r["point"]: r["paper"] for r in measured if r["paper"] != ""}
+    papers = {r["point"]: r["paper"] for r in rows if r["paper"] != ""}
     numeric = paper_numbers(papers)
     by_label = {r["point"]: r for r in measured}
     statements = [f"our best point: {_point(ours, over)}"]
@@ -161,6 +170,8 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     paper_point = paper_best(papers)
     if paper_point is None:
         return statements + ["the paper gives no number for a measured point: no ordering to check"]
+    if paper_point not in by_label:
+        return statements + [f"the paper's best point {paper_point} has no {_measure(over)} yet: no ordering to check"]
     best = by_label[paper_point]
     if best is ours:
         statements.append(f"the paper's best point {_point(best, over)} is our best too")
@@ -172,6 +183,9 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
                           "not resolved against the paper")
     if len(numeric) >= 2:
         worst = min(numeric, key=numeric.get)
+        if worst not in by_label:
+            return statements + [f"the paper's worst point {worst} has no {_measure(over)} yet: {paper_point} against it "
+                                 "is not checked"]
         pair = f"({_point(best, over)} vs {_point(by_label[worst], over)})"
         gap = f"{paper_point} above {worst} (paper: {numeric[paper_point]:g} vs {numeric[worst]:g})"
         statements.append({

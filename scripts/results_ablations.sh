@@ -37,11 +37,10 @@ VLA_TASKS=${VLA_TASKS:-button-press,drawer-open,reach,hand-insert}
 OUT=${RESULTS_OUT:-docs/results/ablations}
 FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
-ABLATIONS=${ABLATIONS:-mask_ratio decoder_depth components}
+GCMAE_ABLATIONS="mask_ratio decoder_depth components"  # the two-level GC-MAE grids, in their default order
+ABLATIONS=${ABLATIONS:-$GCMAE_ABLATIONS}
 for ablation in $ABLATIONS; do  # before any work
-  case $ablation in mask_ratio|decoder_depth|components) ;;
-    *) echo "ABLATIONS: '$ablation' is not one of mask_ratio, decoder_depth, components" >&2; exit 2 ;;
-  esac
+  [[ " $GCMAE_ABLATIONS " == *" $ablation "* ]] || { echo "ABLATIONS: '$ablation' is not one of $GCMAE_ABLATIONS" >&2; exit 2; }
 done
 SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
        ${POINTS:+--points "$POINTS"})

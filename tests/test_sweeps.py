@@ -494,6 +494,7 @@ def test_a_trial_whose_objective_is_not_a_number_fails_saying_so(small_store_dir
     assert trials[0].user_attrs["error"].startswith("the objective 'val/loss' is nan")
     assert "this run: 0 completed, 0 pruned, 2 failed" in capsys.readouterr().out
 
+
 def _passes(sweep, point, seed, *, metrics, **_):
     metrics["pretrain"] = {"val/loss": point.params["mask_ratio"]}
 

@@ -100,19 +100,18 @@ def summarize(study: optuna.Study) -> list[dict]:
     order += [p for p in paper if p not in order]
     rows = []
     for label in order:
-        trials.setdefault(label, [])
-        params.setdefault(label, grid_points.get(label, {}))
-        values = [t.value for t in trials[label] if t.state == TrialState.COMPLETE]
+        point_trials = trials.get(label, [])  # none yet for a paper point not measured
+        values = [t.value for t in point_trials if t.state == TrialState.COMPLETE]
         interval = seed_interval(values)
         rows.append({
-            "sweep": study.study_name, "point": label, "params": json.dumps(params[label], sort_keys=True),
+            "sweep": study.study_name, "point": label, "params": json.dumps(params.get(label, grid_points.get(label, {})), sort_keys=True),
             "n_seeds": len(values), "mean": statistics.fmean(values) if values else "",
             "std": statistics.stdev(values) if len(values) > 1 else (0.0 if values else ""),
             "ci_low": interval[0] if interval else "", "ci_high": interval[1] if interval else "",
-            "paper": paper.get(label, ""), "pruned": sum(t.state == TrialState.PRUNED for t in trials[label]),
-            "failed": sum(t.state == TrialState.FAIL for t in trials[label]), "metric": definition.get("metric", ""),
-            **rollout_interval(trials[label]), "level": definition.get("level", ""), "chosen": ", ".join(chosen.get(label, [])),
-            **start_gain(trials[label], definition.get("metric", "")),
+            "paper": paper.get(label, ""), "pruned": sum(t.state == TrialState.PRUNED for t in point_trials),
+            "failed": sum(t.state == TrialState.FAIL for t in point_trials), "metric": definition.get("metric", ""),
+            **rollout_interval(point_trials), "level": definition.get("level", ""), "chosen": ", ".join(chosen.get(label, [])),
+            **start_gain(point_trials, definition.get("metric", "")),
         })
     return rows
 

@@ -89,6 +89,8 @@ def fps_test_clouds() -> dict[str, np.ndarray]:
         "repeated points": np.repeat(rng.uniform(size=(400, 3)), 3, axis=0),
         "one point many times": np.zeros((300, 3)),
         "a flat sheet": np.c_[rng.uniform(size=(2000, 2)), np.zeros(2000)],
+        # Midpoint splits peel the tail off one point at a time: a deep, lopsided tree.
+        "a far-flung tail": np.concatenate([rng.uniform(size=(1500, 3)), np.c_[2.0 ** np.arange(1, 40), np.zeros((39, 2))]]),
     }
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from lift3dvla.geometry.checks import check_points
-from lift3dvla.geometry.cloud_fps import grid_fps
+from lift3dvla.geometry.cloud_fps import tree_fps
 
 
 def gather_points(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -48,9 +48,9 @@ def farthest_point_sample(
         starts = torch.randint(0, n, (batch,), device=device, generator=generator)
     else:
         starts = torch.full((batch,), start_index, dtype=torch.long, device=device)
-    if device.type == "cpu" and batch > 0:  # the grid-pruned loop cloud by cloud (checked above): the same sequence, faster
+    if device.type == "cpu" and batch > 0:  # the tree-pruned loop cloud by cloud (checked above): the same sequence, faster
         clouds = np.ascontiguousarray(pts.numpy())
-        return torch.from_numpy(np.stack([grid_fps(cloud, num_samples, s) for cloud, s in zip(clouds, starts.tolist())]))
+        return torch.from_numpy(np.stack([tree_fps(cloud, num_samples, s) for cloud, s in zip(clouds, starts.tolist())]))
     return farthest_point_sample_loop(pts, num_samples, starts)
 
 

@@ -757,6 +757,18 @@ def test_a_paper_point_not_measured_yet_is_named_not_replaced_by_a_measured_one(
     assert "is our best too" in text and "the paper's worst point 1 has no completed trial yet" in text, text
 
 
+def test_a_screening_reports_every_grid_point_and_a_confirmation_only_its_own():
+    from lift3dvla.sweeps.report import summarize
+
+    grid = [{"name": "mask_ratio", "values": [0.2, 0.4, 0.6, 0.8]}]
+    for level, expected in (("screening", ["0.2", "0.4", "0.6", "0.8"]), ("confirmation", ["0.4", "0.6"])):
+        study = _measured_study({"0.4": [0.8, 0.82]}, {"0.6": "best"})
+        study.set_user_attr("definition", {"metric": "rollout/success_mean", "space": grid, "level": level})
+        rows = summarize(study)
+        assert [r["point"] for r in rows] == expected, level
+        assert [r["n_seeds"] for r in rows] == [2 if r["point"] == "0.4" else 0 for r in rows]
+
+
 def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     from lift3dvla.sweeps.report import ordering_statements, summarize
 
@@ -765,6 +777,7 @@ def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     assert "our best point: 0.6" in text and "is our best too" in text, text
     one_seed = "\n".join(ordering_statements(summarize(_measured_study({"0.2": [0.3], "0.6": [0.2]}, {"0.6": "best"}))))
     assert "one seed, no interval" in one_seed and "not resolved against the paper" in one_seed, one_seed
+    assert "without intervals to compare" in one_seed and "within the interval" not in one_seed, one_seed
     assert ordering_statements([]) == ["no point has a completed trial yet"]
 
 

@@ -82,8 +82,9 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
 
 
 def summarize(study: optuna.Study) -> list[dict]:
-    """One row per point with trials or a number in the paper (``n_seeds`` 0 until one completes), in the
-    sweep's grid order (then any other sampled points)."""
+    """One row per point with trials or a number in the paper, and at a screening (which runs the whole
+    grid) per grid point (``n_seeds`` 0 until one completes, so the table shows what is still to run), in
+    the sweep's grid order (then any other sampled points)."""
     definition = study.user_attrs.get("definition", {})
     paper = study.user_attrs.get("paper", {})
     chosen = study.user_attrs.get("chosen", {})
@@ -96,7 +97,8 @@ def summarize(study: optuna.Study) -> list[dict]:
             trials.setdefault(label, []).append(t)
             params.setdefault(label, {k: v for k, v in t.params.items() if k != "seed"})
     grid_points = {point_label(p): p for p in grid_params(grid)}
-    order = [p for p in grid_points if p in trials or p in paper] + [p for p in trials if p not in grid_points]
+    screening = definition.get("level") == "screening"
+    order = [p for p in grid_points if screening or p in trials or p in paper] + [p for p in trials if p not in grid_points]
     order += [p for p in paper if p not in order]
     rows = []
     for label in order:
@@ -177,6 +179,9 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     elif _compare(ours, best, maximize, over) == "holds":  # ours has the best value: never "reversed"
         statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
                           "the intervals: the paper's ordering does not hold")
+    elif "" in (best[OVER[over][1]], ours[OVER[over][1]]):  # a point of one seed (or no rollouts) has no interval
+        statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
+                          "intervals to compare: not resolved against the paper")
     else:
         statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}: "
                           "not resolved against the paper")

@@ -82,9 +82,9 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
 
 
 def summarize(study: optuna.Study) -> list[dict]:
-    """One row per point with trials or a number in the paper, and at a screening (which runs the whole
-    grid) per grid point (``n_seeds`` 0 until one completes, so the table shows what is still to run), in
-    the sweep's grid order (then any other sampled points)."""
+    """One row per point that has trials or a number in the paper, and at a screening (which runs the
+    whole grid) per grid point, in the sweep's grid order (then any other sampled points). A point not
+    measured yet has ``n_seeds`` 0, so the table shows what is still to run."""
     definition = study.user_attrs.get("definition", {})
     paper = study.user_attrs.get("paper", {})
     chosen = study.user_attrs.get("chosen", {})

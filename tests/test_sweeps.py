@@ -778,6 +778,8 @@ def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     one_seed = "\n".join(ordering_statements(summarize(_measured_study({"0.2": [0.3], "0.6": [0.2]}, {"0.6": "best"}))))
     assert "one seed, no interval" in one_seed and "not resolved against the paper" in one_seed, one_seed
     assert "without intervals to compare" in one_seed and "within the interval" not in one_seed, one_seed
+    worst_one_seed = "\n".join(ordering_statements(summarize(_measured_study({"1": [0.3], "16": [0.4]}, {"1": 84.3, "16": 87.2}))))
+    assert "16 above 1 (paper: 87.2 vs 84.3): not resolved, without intervals to compare" in worst_one_seed, worst_one_seed
     assert ordering_statements([]) == ["no point has a completed trial yet"]
 
 

@@ -192,9 +192,11 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
                                  "is not checked"]
         pair = f"({_point(best, over)} vs {_point(by_label[worst], over)})"
         gap = f"{paper_point} above {worst} (paper: {numeric[paper_point]:g} vs {numeric[worst]:g})"
+        one_seed = "" in (best[OVER[over][1]], by_label[worst][OVER[over][1]])
+        overlap = "without intervals to compare" if one_seed else "the intervals overlap"
         statements.append({
             "holds": f"{gap}: holds, by more than the intervals {pair}",
-            "not resolved": f"{gap}: not resolved, the intervals overlap {pair}",
+            "not resolved": f"{gap}: not resolved, {overlap} {pair}",
             "reversed": f"{gap}: reversed, {worst} is above by more than the intervals {pair}",
         }[_compare(best, by_label[worst], maximize, over)])
     return statements

@@ -136,11 +136,16 @@ def _measure(over: str) -> str:
     return "completed trial" if over == "seeds" else "recorded rollouts"
 
 
+def _without_interval(over: str, *rows: dict) -> bool:
+    """Whether any of ``rows`` lacks an interval (one seed, or no rollouts)."""
+    return any(row[OVER[over][1]] == "" for row in rows)
+
+
 def _compare(better: dict, worse: dict, maximize: bool, over: str = "seeds") -> str:
     """Whether ``better`` beats ``worse`` by more than their intervals (they do not overlap): "holds",
     "reversed" or "not resolved"."""
     _, low, high, _ = OVER[over]
-    if better[low] == "" or worse[low] == "":
+    if _without_interval(over, better, worse):
         return "not resolved"
     above = lambda a, b: a[low] > b[high] if maximize else a[high] < b[low]  # noqa: E731
     return "holds" if above(better, worse) else "reversed" if above(worse, better) else "not resolved"
@@ -179,7 +184,7 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     elif _compare(ours, best, maximize, over) == "holds":  # ours has the best value: never "reversed"
         statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
                           "the intervals: the paper's ordering does not hold")
-    elif "" in (best[OVER[over][1]], ours[OVER[over][1]]):  # a point of one seed (or no rollouts) has no interval
+    elif _without_interval(over, best, ours):
         statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
                           "intervals to compare: not resolved against the paper")
     else:
@@ -192,8 +197,7 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
                                  "is not checked"]
         pair = f"({_point(best, over)} vs {_point(by_label[worst], over)})"
         gap = f"{paper_point} above {worst} (paper: {numeric[paper_point]:g} vs {numeric[worst]:g})"
-        one_seed = "" in (best[OVER[over][1]], by_label[worst][OVER[over][1]])
-        overlap = "without intervals to compare" if one_seed else "the intervals overlap"
+        overlap = "without intervals to compare" if _without_interval(over, best, by_label[worst]) else "the intervals overlap"
         statements.append({
             "holds": f"{gap}: holds, by more than the intervals {pair}",
             "not resolved": f"{gap}: not resolved, {overlap} {pair}",

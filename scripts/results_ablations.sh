@@ -28,6 +28,8 @@
 #   ABLATIONS="components decoder_depth" bash scripts/results_ablations.sh  # some GC-MAE grids, in this order
 #   ABLATIONS=decoder_depth POINTS=16 SEEDS=0 LEVELS=screening bash scripts/results_ablations.sh  # one cell
 #   DRY_RUN=1 bash scripts/results_ablations.sh           # check every study and print its trials
+#   WORKERS=2 bash scripts/results_ablations.sh           # two trials at once, one core each: 1.36x the
+#                                         # samples/s of one on 2 cores (benchmarks/sweep_workers.py)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-.venv/bin/python}
@@ -42,7 +44,7 @@ ABLATIONS=${ABLATIONS:-$GCMAE_ABLATIONS}
 for ablation in $ABLATIONS; do  # before any work
   [[ " $GCMAE_ABLATIONS " == *" $ablation "* ]] || { echo "ABLATIONS: '$ablation' is not one of $GCMAE_ABLATIONS" >&2; exit 2; }
 done
-SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
+SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps --workers "${WORKERS:-1}" ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
        ${POINTS:+--points "$POINTS"})
 REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage sqlite:///runs/sweeps/optuna.db)
 QUIET=(--set pretrain.trainer.enable_progress_bar=false)

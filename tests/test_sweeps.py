@@ -105,7 +105,7 @@ def stages_in_process(monkeypatch):
     from lift3dvla.cli import main as cli_main
     from lift3dvla.sweeps import stages
 
-    def run_stage(stage: str, args: list[str], log: Path, storage: str) -> None:
+    def run_stage(stage: str, args: list[str], log: Path, storage: str, threads: int | None = None) -> None:
         log.parent.mkdir(parents=True, exist_ok=True)
         monkeypatch.setenv(stages.STORAGE_ENV, storage)  # as the subprocess's environment holds it
         with open(log, "w") as out, contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
@@ -497,6 +497,37 @@ def test_a_trial_whose_objective_is_not_a_number_fails_saying_so(small_store_dir
 
 def _passes(sweep, point, seed, *, metrics, **_):
     metrics["pretrain"] = {"val/loss": point.params["mask_ratio"]}
+
+
+def test_workers_share_the_cores_among_their_stage_processes(monkeypatch):
+    from lift3dvla.sweeps.runner import stage_threads
+    from lift3dvla.sweeps.stages import STORAGE_ENV, stage_env
+
+    assert stage_threads(1, cores=2) is None  # one worker: torch's default, every core
+    assert [stage_threads(w, cores=c) for w, c in [(2, 2), (4, 2), (3, 16), (2, 16)]] == [1, 1, 5, 8]
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert "OMP_NUM_THREADS" not in stage_env("sqlite:///s.db")
+    env = stage_env("sqlite:///s.db", threads=1)
+    assert env["OMP_NUM_THREADS"] == "1" and env[STORAGE_ENV] == "sqlite:///s.db"
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's setting wins
+    assert stage_env("sqlite:///s.db", threads=1)["OMP_NUM_THREADS"] == "3"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_each_trial_gets_its_workers_share_of_the_cores(workers, small_store_dir, tmp_path, monkeypatch):
+    from lift3dvla.sweeps.runner import stage_threads
+
+    monkeypatch.chdir(tmp_path)
+    seen = []
+
+    def record(sweep, point, seed, *, metrics, threads, **_):
+        seen.append(threads)
+        _passes(sweep, point, seed, metrics=metrics)
+
+    monkeypatch.setattr("lift3dvla.sweeps.runner.run_trial_stages", record)
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert sweep_main([str(tiny_sweep(tmp_path, small_store_dir, "shared")), "--storage", url, "--workers", str(workers)]) == 0
+    assert seen == [stage_threads(workers)] * 2 and (seen[0] is None) == (workers == 1)
 
 
 def test_a_trial_failed_as_stale_says_so(small_store_dir, tmp_path, capsys, monkeypatch):

@@ -22,6 +22,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import shutil
 import threading
 import time
@@ -171,7 +172,7 @@ class Run:
                 return log_dir, done.user_attrs["metrics"][stage], command, f"{name} trial {done.number}"
         return None
 
-    def worker(self, name: str) -> None:
+    def worker(self, name: str, threads: int | None = None) -> None:
         beat = self.storage.heartbeat_interval
         while self._take_budget():
             claim = self._claim()
@@ -183,9 +184,9 @@ class Run:
                 log.info("[%s] every free point is running in another worker; waiting", name)
                 time.sleep(beat)
                 continue
-            self._run(name, *claim)
+            self._run(name, *claim, threads=threads)
 
-    def _run(self, name: str, trial: optuna.Trial, point: Point, seed: int) -> None:
+    def _run(self, name: str, trial: optuna.Trial, point: Point, seed: int, threads: int | None = None) -> None:
         trial_dir = self.save_dir / f"trial_{trial.number}"
         if trial_dir.exists():  # left by a deleted study of the same name
             shutil.rmtree(trial_dir)
@@ -218,7 +219,7 @@ class Run:
 
                 run_trial_stages(self.sweep, point, seed, save_dir=self.save_dir, trial=trial.number, trial_id=trial._trial_id,
                                  storage=self.storage_url, metrics=metrics, commands=commands,
-                                 on_stage=lambda stage: log.info("%s: %s", prefix, stage), reuse=reuse)
+                                 on_stage=lambda stage: log.info("%s: %s", prefix, stage), reuse=reuse, threads=threads)
             value = next((m[self.sweep.metric] for m in reversed(list(metrics.values())) if self.sweep.metric in m), None)
             if value is None:
                 raise RuntimeError(f"no stage logged the objective {self.sweep.metric!r}; logged: "
@@ -287,12 +288,26 @@ def _heartbeat(storage: optuna.storages.RDBStorage, trial_id: int, stop: threadi
             log.warning("heartbeat of trial %d failed: %s", trial_id, error)
 
 
+def stage_threads(workers: int, cores: int | None = None) -> int | None:
+    """Torch threads for each stage process while ``workers`` trials share this machine's ``cores``
+    (default: the cores this process may run on): an equal share, at least one; None for one worker
+    (torch's default, every core)."""
+    if workers <= 1:
+        return None
+    cores = cores or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return max(1, cores // workers)
+
+
 def run_sweep(run: Run, workers: int = 1) -> dict:
-    """Run workers until the grid (or TPE budget, or ``max_trials``) is done; return state counts."""
-    threads = [threading.Thread(target=run.worker, args=(f"w{i}",), daemon=True) for i in range(1, workers)]
+    """Run workers until the grid (or TPE budget, or ``max_trials``) is done; return state counts. With
+    several workers each trial's stages get an equal share of the cores (``stage_threads``)."""
+    share = stage_threads(workers)
+    if share is not None:
+        log.info("%d workers: each stage runs with OMP_NUM_THREADS=%s", workers, os.environ.get("OMP_NUM_THREADS", share))
+    threads = [threading.Thread(target=run.worker, args=(f"w{i}", share), daemon=True) for i in range(1, workers)]
     for thread in threads:
         thread.start()
-    run.worker("w0")
+    run.worker("w0", share)
     for thread in threads:
         thread.join()
     return dict(run.counts)

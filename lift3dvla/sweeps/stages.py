@@ -138,14 +138,26 @@ def _die_with_parent() -> None:
         _PRCTL(1, int(signal.SIGKILL))
 
 
-def run_stage(stage: str, args: list[str], log: Path, storage: str) -> None:
-    """Run ``lift3dvla <args>`` with its output in ``log``; raise StageFailed on a non-zero exit."""
+def stage_env(storage: str, threads: int | None = None) -> dict[str, str]:
+    """A stage process's environment: this one's, the storage (the pruning callback reports to it) and,
+    with ``threads``, ``OMP_NUM_THREADS`` unless the user set it: fits sharing the cores must not each
+    start a thread per core, or every parallel op waits on a descheduled thread
+    (``benchmarks/sweep_workers.py``)."""
+    env = {**os.environ, STORAGE_ENV: storage}
+    if threads is not None:
+        env.setdefault("OMP_NUM_THREADS", str(threads))
+    return env
+
+
+def run_stage(stage: str, args: list[str], log: Path, storage: str, threads: int | None = None) -> None:
+    """Run ``lift3dvla <args>`` with its output in ``log`` (``threads``: see ``stage_env``); raise
+    StageFailed on a non-zero exit."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as out:
         out.write("$ lift3dvla " + " ".join(args) + "\n")
         out.flush()
         code = subprocess.run([sys.executable, "-m", "lift3dvla.cli", *args], stdout=out, stderr=subprocess.STDOUT,
-                              stdin=subprocess.DEVNULL, env={**os.environ, STORAGE_ENV: storage},
+                              stdin=subprocess.DEVNULL, env=stage_env(storage, threads),
                               preexec_fn=_die_with_parent if _PRCTL else None).returncode
     if code != 0:
         raise StageFailed(stage, code, log)
@@ -183,10 +195,12 @@ def eval_metrics(path: Path) -> dict[str, float]:
 def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, trial: int, trial_id: int,
                      storage: str, metrics: dict[str, dict[str, float]], commands: dict[str, list[str]],
                      on_stage: Callable[[str], None] = lambda stage: None,
-                     reuse: Callable[[str], tuple[Path, dict[str, float], list[str]] | None] = lambda stage: None) -> None:
+                     reuse: Callable[[str], tuple[Path, dict[str, float], list[str]] | None] = lambda stage: None,
+                     threads: int | None = None) -> None:
     """Run the point's stages in order, filling in each stage's metrics and command as it goes (so a
     failed trial still records what it ran). ``reuse(stage)`` may hand over a pretrain stage another
-    trial ran with the same inputs: (its log directory, its metrics, its command); it is then not run."""
+    trial ran with the same inputs: (its log directory, its metrics, its command); it is then not run.
+    ``threads``: each stage process's torch threads (``stage_env``)."""
     trial_dir = save_dir / f"trial_{trial}"
     encoder = ckpt = None
     for stage in point.stages:
@@ -199,12 +213,12 @@ def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, t
         if stage == "evaluate":
             out = trial_dir / "eval.json"
             commands[stage] = eval_args(sweep, point, str(ckpt), str(out))
-            run_stage(stage, commands[stage], trial_dir / "evaluate.log", storage)
+            run_stage(stage, commands[stage], trial_dir / "evaluate.log", storage, threads)
             metrics[stage] = eval_metrics(out)
             continue
         commands[stage] = fit_args(sweep, point, stage, seed=seed, save_dir=str(save_dir), trial=trial,
                                    trial_id=trial_id, encoder=encoder)
-        run_stage(stage, commands[stage], trial_dir / f"{stage}.log", storage)
+        run_stage(stage, commands[stage], trial_dir / f"{stage}.log", storage, threads)
         metrics[stage] = scalars(log_dir)
         checkpoints = log_dir / "checkpoints"
         if stage == "pretrain":

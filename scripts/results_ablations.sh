@@ -17,7 +17,7 @@
 # is committed with the CSVs, and a machine without runs/sweeps/optuna.db starts from it: finished trials are
 # kept across machines, a trial cut off goes stale and runs again.
 # After each study its sweep-report CSV goes to $RESULTS_OUT/<study>.csv and its printed report (intervals and the
-# computed ordering statements) to <study>.txt (commit them as they grow); at the end
+# computed ordering statements) to <study>.txt, the same in Markdown to <study>.md (commit them as they grow); at the end
 # notebooks/ablations.ipynb runs headless and writes its PNGs (each study beside the paper's numbers) to
 # $FIGURES_OUT (default docs/results/figures), which docs/results.md links.
 #
@@ -68,7 +68,7 @@ source.close()' "$STORAGE_FILE" "$SNAPSHOT"
 report() {  # report STUDY: its CSV and the printed report (intervals, ordering statements), unless a dry run
   [ -n "${DRY_RUN:-}" ] && return
   mkdir -p "$OUT"
-  "${REPORT[@]}" "$1" --out "$OUT/$1.csv" | tee "$OUT/$1.txt"
+  "${REPORT[@]}" "$1" --out "$OUT/$1.csv" --markdown "$OUT/$1.md" | tee "$OUT/$1.txt"
   snapshot
 }
 mkdir -p runs/sweeps

@@ -826,6 +826,13 @@ def test_sweep_report_prints_the_intervals_and_the_statements(tmp_path, capsys):
     assert "ci_low" in printed and "- 4x4 above 1x1 (paper: 87.7 vs 82.5): holds" in printed, printed
     header = out_csv.read_text().splitlines()[0]
     assert header.startswith("sweep,point,params,n_seeds,mean,std,ci_low,ci_high,paper")
+    out_md = tmp_path / "docs" / "layers.md"
+    assert report_main(["layers", "--storage", url, "--markdown", str(out_md)]) == 0
+    markdown = out_md.read_text().splitlines()
+    table = [line for line in markdown if line.startswith("|")]
+    assert table[0].startswith("| point | n_seeds | mean | std | ci_low | ci_high | paper") and set(table[1]) == set("|-"), markdown
+    assert len(table) == 4 and table[2].startswith("| 1x1 | 3 | 0.510 | 0.010 |") and all(r.count("|") == table[0].count("|") for r in table)
+    assert any(line.startswith("- 4x4 above 1x1 (paper: 87.7 vs 82.5): holds") for line in markdown), markdown
 
 
 # --- two-level sweeps: the screening by feature probe, the confirmation by rollouts ----------------

@@ -213,7 +213,7 @@ def _level(study) -> str:
 
 
 def report_main(argv: list[str]) -> int:
-    from lift3dvla.sweeps.report import format_table, load_study, ordering_statements, summarize, write_csv
+    from lift3dvla.sweeps.report import load_study, summarize, write_csv
     from lift3dvla.sweeps.storage import default_storage
 
     parser = OneLineArgumentParser(prog="lift3dvla sweep-report",
@@ -221,6 +221,7 @@ def report_main(argv: list[str]) -> int:
     parser.add_argument("study", help="study name (printed by lift3dvla sweep, e.g. mask_ratio-cpu)")
     parser.add_argument("--storage", default=default_storage(), help="Optuna storage URL (default sqlite:///runs/sweeps/optuna.db)")
     parser.add_argument("--out", default=None, help="write the rows as CSV here")
+    parser.add_argument("--markdown", default=None, help="write the report (table and statements) as Markdown here")
     args = parser.parse_args(argv)
     try:
         study = load_study(args.study, args.storage)
@@ -228,15 +229,28 @@ def report_main(argv: list[str]) -> int:
         print(f"lift3dvla sweep-report: {error}", file=sys.stderr)
         return 2
     rows = summarize(study)
-    print(f"study {args.study}{_level(study)} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success; "
-          "ci: 95% t interval over seeds" + ("; wilson: 95% interval of every seed's rollouts pooled" if any(r["episodes"] for r in rows) else "") + ")")
-    print(format_table(rows))
-    direction = study.direction.name.lower()
-    print("\n".join(f"- {line}" for line in ordering_statements(rows, direction)))
-    if any(r["episodes"] for r in rows):
-        print("pooled rollouts (Wilson intervals):")
-        print("\n".join(f"- {line}" for line in ordering_statements(rows, direction, over="rollouts")))
+    print(_report(args.study, study, rows))
     if args.out:
         write_csv(rows, args.out)
         print(f"wrote {args.out}")
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(_report(args.study, study, rows, markdown=True) + "\n")
+        print(f"wrote {args.markdown}")
     return 0
+
+
+def _report(name: str, study, rows: list[dict], markdown: bool = False) -> str:
+    """The printed report: what the columns are, the table, the ordering statements (over seeds, and over
+    pooled rollouts where there are some); ``markdown``: the same as Markdown, for docs and notebooks."""
+    from lift3dvla.sweeps.report import format_table, ordering_statements
+
+    rollouts = any(r["episodes"] for r in rows)
+    header = (f"study {name}{_level(study)} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success; "
+              "ci: 95% t interval over seeds" + ("; wilson: 95% interval of every seed's rollouts pooled" if rollouts else "") + ")")
+    direction = study.direction.name.lower()
+    parts = [header, format_table(rows, markdown), "\n".join(f"- {line}" for line in ordering_statements(rows, direction))]
+    if rollouts:
+        parts += ["pooled rollouts (Wilson intervals):",
+                  "\n".join(f"- {line}" for line in ordering_statements(rows, direction, over="rollouts"))]
+    return "\n\n".join(parts) if markdown else "\n".join(parts)

@@ -214,8 +214,9 @@ def write_csv(rows: list[dict], path: str | Path) -> None:
         writer.writerows(rows)
 
 
-def format_table(rows: list[dict]) -> str:
-    """The rows as text; the rollout columns where some point has rollouts, the reasons at a confirmation."""
+def format_table(rows: list[dict], markdown: bool = False) -> str:
+    """The rows as aligned text or, with ``markdown``, a Markdown table; the rollout columns where some
+    point has rollouts, the reasons at a confirmation."""
     def cell(column: str, v) -> str:
         return f"{v:.3f}" if isinstance(v, float) and column not in ("paper",) else str(v)
 
@@ -227,5 +228,8 @@ def format_table(rows: list[dict]) -> str:
     if any(r["start"] != "" for r in rows):
         shown += ("n_start", "start", "gain", "gain_low", "gain_high")
     table = [shown] + [tuple(cell(c, r[c]) for c in shown) for r in rows]
+    if markdown:
+        lines = ["| " + " | ".join(row) + " |" for row in table]
+        return "\n".join([lines[0], "|" + "---|" * len(shown), *lines[1:]])
     widths = [max(len(row[i]) for row in table) for i in range(len(shown))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in table)

@@ -83,9 +83,9 @@ def main() -> None:
         child(args.child, args.seconds, args.ready, args.parties, args.data, args.tasks)
         return
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-    from lift3dvla.sweeps.runner import stage_threads
+    from lift3dvla.sweeps.runner import stage_threads, usable_cores
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = usable_cores()
     arrangements = {"one": [cores], "shared": [stage_threads(2, cores)] * 2, "oversubscribed": [cores] * 2}
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data

@@ -288,14 +288,18 @@ def _heartbeat(storage: optuna.storages.RDBStorage, trial_id: int, stop: threadi
             log.warning("heartbeat of trial %d failed: %s", trial_id, error)
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def stage_threads(workers: int, cores: int | None = None) -> int | None:
     """Torch threads for each stage process while ``workers`` trials share this machine's ``cores``
-    (default: the cores this process may run on): an equal share, at least one; None for one worker
-    (torch's default, every core)."""
+    (default: ``usable_cores``): an equal share, at least one; None for one worker (torch's default,
+    every core)."""
     if workers <= 1:
         return None
-    cores = cores or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-    return max(1, cores // workers)
+    return max(1, (cores or usable_cores()) // workers)
 
 
 def run_sweep(run: Run, workers: int = 1) -> dict:

@@ -25,8 +25,11 @@ from lift3dvla.data.store import (
     IncompatibleStoreError,
     IncompleteStoreError,
     NotAStoreError,
+    StoreBusyError,
     StoreError,
+    lock_path,
     store_path,
+    writer_lock,
 )
 from lift3dvla.envs import MetaWorldPointCloudEnv
 
@@ -174,6 +177,33 @@ def test_rerun_resumes_and_extends(small_store, small_store_dir, tmp_path):
     np.testing.assert_array_equal(store.read("point_cloud", slice(0, small_store.num_frames)), small_store.read("point_cloud", slice(None)))
 
 
+def test_rerun_of_a_finished_collection_writes_nothing(small_store_dir, tmp_path):
+    # Other processes may be training on the store: a rerun must not mark it unfinished, even briefly
+    # (a sweep's trial opening it then failed as incomplete). With nothing to do it takes no lock either.
+    out = tmp_path / "out"
+    path = copy_store(store_path(small_store_dir, "reach"), out.mkdir() or out)
+    before = files(path)
+    with writer_lock(path):
+        assert cli(["collect", "--episodes", "3", "--out", str(out), *SMALL_FLAGS]) == 0
+    assert files(path) == before
+
+
+def test_a_second_writer_is_refused_and_changes_nothing(small_store_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    path = copy_store(store_path(small_store_dir, "reach"), out.mkdir() or out)
+    before = files(path)
+    with writer_lock(path):
+        with pytest.raises(StoreBusyError, match=f"pid {os.getpid()}"):
+            with writer_lock(path):
+                pass
+        assert cli(["collect", "--episodes", "4", "--out", str(out), *SMALL_FLAGS]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is being written by pid" in err and "reach.zarr" in err
+    assert files(path) == before  # its temporary files and tail are the holder's, untouched
+    assert cli(["collect", "--episodes", "4", "--out", str(out), *SMALL_FLAGS]) == 0  # released on exit
+    assert_whole(DemoStore.open(path), 4)
+
+
 def test_rejections_and_retry_limit(tmp_path, capsys):
     # Reach cannot succeed within 10 steps: every attempt is rejected until the limit (2 per episode).
     code = cli(["collect", "--episodes", "2", "--out", str(tmp_path), "--max-steps", "10", "--attempts-per-episode", "2", *SMALL_FLAGS])
@@ -311,7 +341,8 @@ def test_sigkill_in_the_first_milliseconds_of_a_store_then_rerun_succeeds(small_
         out = tmp_path / f"out{attempt}"
         process = subprocess.Popen([*command, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not (out.is_dir() and any(out.iterdir())):  # the store's first byte
+        while time.monotonic() < deadline and not (out.is_dir() and set(out.iterdir()) - {lock_path(store_path(out, "reach"))}):
+            # the store's first byte (the writer lock beside it comes first)
             time.sleep(0.001)
         time.sleep(float(rng.uniform(0.0, 0.02)))
         os.kill(process.pid, signal.SIGKILL)
@@ -416,7 +447,7 @@ def test_repair_keeps_intact_episodes_and_records_the_damaged_one_from_its_seed(
     assert report.repair == RepairReport(intact_seeds=(0, 3, 5), recorded_seeds=(2,), rejected=0, frames=frames)
     # The store's counts: 4 kept of 6 attempts, the 2 rejected being seeds 1 and 4 of the collection.
     assert (report.kept, report.attempts, report.rejected, report.frames) == (4, 6, 2, frames)
-    assert [entry.name for entry in tmp_path.iterdir()] == ["reach.zarr"]  # no copy or set-aside store left
+    assert sorted(entry.name for entry in tmp_path.iterdir()) == [".reach.zarr.lock", "reach.zarr"]  # no copy or set-aside store left
 
 
 def test_repair_searches_lost_seeds_in_an_unreadable_chunk(uninterrupted_dir, tmp_path, monkeypatch):
@@ -444,7 +475,7 @@ def test_repair_of_an_undamaged_store_changes_nothing(uninterrupted_dir, tmp_pat
     attrs_before["collection"].pop("command")
     assert attrs_after == attrs_before and after == before and seeds == []
     assert "4/4 episodes, 2 rejected of 6 attempts, nothing new to record" in capsys.readouterr().out
-    assert [entry.name for entry in tmp_path.iterdir()] == ["reach.zarr"]
+    assert sorted(entry.name for entry in tmp_path.iterdir()) == [".reach.zarr.lock", "reach.zarr"]
 
 
 @pytest.mark.parametrize("moment", ["copying", "setting aside", "moving in", "deleting"])
@@ -499,7 +530,7 @@ def test_a_killed_repair_loses_nothing_and_its_rerun_gives_the_uninterrupted_sto
     swapped = moment in ("moving in", "deleting")
     collect(small_config(tmp_path, **REPAIR), repair=not swapped)
     assert_same_as_uninterrupted(path, uninterrupted_dir)
-    assert seeds == [] and [entry.name for entry in tmp_path.iterdir()] == ["reach.zarr"]
+    assert seeds == [] and sorted(entry.name for entry in tmp_path.iterdir()) == [".reach.zarr.lock", "reach.zarr"]
 
 
 def test_a_store_that_cannot_be_repaired_gets_one_line_naming_it(small_store_dir, tmp_path, capsys):

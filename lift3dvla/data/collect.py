@@ -36,6 +36,7 @@ from lift3dvla.data.store import (
     StoreLayout,
     is_demo_store,
     store_path,
+    writer_lock,
 )
 from lift3dvla.data.workers import BackgroundWriter, run_in_processes
 from lift3dvla.envs.metaworld_env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, MetaWorldPointCloudEnv, camera_names
@@ -259,25 +260,49 @@ def _store_attrs(config: CollectConfig, task: str, env: MetaWorldPointCloudEnv) 
 
 def collect_task(config: CollectConfig, task: str, progress: ProgressFn | None = None, *, repair: bool = False) -> TaskReport:
     """Collect (or resume) one task's store until it holds ``config.episodes`` episodes or the
-    attempt limit is reached."""
+    attempt limit is reached. A store this run would not change is only read: a rerun of a finished
+    collection writes nothing, so it is safe while other processes train on the store."""
     path = store_path(config.out, task)
-    env = MetaWorldPointCloudEnv(task, **config.env_kwargs())
-    start = time.perf_counter()
-    try:
-        # A first reset checks the crop box keeps points and gives the camera poses for the metadata.
-        env.reset(seed=config.seed)
-        record = partial(_record_first_success, env, scripted_policy(task), config.success_hold) if repair else None
-        store, repaired = open_task_store(
-            path,
-            config.layout(),
-            partial(_store_attrs, config, task, env),
-            {"episodes": config.episodes, "max_attempts": config.max_attempts, "command": config.command(task)},
-            record,
-        )
-        report = _collect_episodes(config, task, env, store, progress)
-    finally:
-        env.close()
+    if not repair and (finished := _finished_report(config, task, path)):
+        return finished
+    with writer_lock(path):
+        env = MetaWorldPointCloudEnv(task, **config.env_kwargs())
+        start = time.perf_counter()
+        try:
+            # A first reset checks the crop box keeps points and gives the camera poses for the metadata.
+            env.reset(seed=config.seed)
+            record = partial(_record_first_success, env, scripted_policy(task), config.success_hold) if repair else None
+            store, repaired = open_task_store(
+                path,
+                config.layout(),
+                partial(_store_attrs, config, task, env),
+                {"episodes": config.episodes, "max_attempts": config.max_attempts, "command": config.command(task)},
+                record,
+            )
+            report = _collect_episodes(config, task, env, store, progress)
+        finally:
+            env.close()
     add_repair_note(report, repaired, start)
+    return report
+
+
+def _finished_report(config: CollectConfig, task: str, path: Path) -> TaskReport | None:
+    """The report of a store that collecting would leave as it is (its collection finished with the
+    status this request would give it, and no episode is left to try for), or None."""
+    if not path.exists():
+        return None
+    store = DemoStore.open(path, allow_incomplete=True)
+    attempts = int(store.attrs["attempts"])
+    done = store.num_episodes >= config.episodes
+    if store.status != (STATUS_COMPLETE if done else STATUS_SHORT) or not (done or attempts >= config.max_attempts):
+        return None
+    return _task_report(config, task, store, attempts, frames=0, seconds=0.0)
+
+
+def _task_report(config: CollectConfig, task: str, store: DemoStore, attempts: int, frames: int, seconds: float) -> TaskReport:
+    report = TaskReport(task, config.episodes, store.num_episodes, attempts, frames, seconds, str(store.path))
+    if report.short_by:
+        report.notes.append(f"retry limit reached: {attempts} attempts (seeds {config.seed}..{config.seed + attempts - 1})")
     return report
 
 
@@ -343,10 +368,7 @@ def _collect_episodes(config: CollectConfig, task: str, env: MetaWorldPointCloud
         writer.submit(store.update_attrs, status=STATUS_COMPLETE if kept >= config.episodes else STATUS_SHORT)
     finally:
         writer.close()
-    report = TaskReport(task, config.episodes, store.num_episodes, attempts, frames, time.perf_counter() - start, str(store.path))
-    if report.short_by:
-        report.notes.append(f"retry limit reached: {attempts} attempts (seeds {config.seed}..{config.seed + attempts - 1})")
-    return report
+    return _task_report(config, task, store, attempts, frames, time.perf_counter() - start)
 
 
 def collect(config: CollectConfig, progress: ProgressFn | None = None, repair: bool = False) -> list[TaskReport]:

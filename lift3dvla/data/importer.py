@@ -63,7 +63,7 @@ from lift3dvla.data.collect import (
     package_versions,
 )
 from lift3dvla.data.repair import Recording, finish_interrupted_repair
-from lift3dvla.data.store import STATUS_COMPLETE, StoreLayout, store_path
+from lift3dvla.data.store import STATUS_COMPLETE, StoreLayout, store_path, writer_lock
 from lift3dvla.data.workers import BackgroundWriter
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, DepthCrop, DepthView, camera_rays, fuse_views, sample_cloud
 
@@ -643,31 +643,32 @@ def import_episodes(config: ImportConfig, progress: ImportProgressFn | None = No
 
         check_depth_and_crop(plan, config, remaining, checking)
         Path(config.out).mkdir(parents=True, exist_ok=True)
-        store, repaired = open_task_store(
-            path, plan.layout(config), partial(_store_attrs, plan, config),
-            {"episodes": total, "max_attempts": total, "command": config.command()},
-            partial(_recorder, plan, config) if repair else None,
-        )
-        remaining = plan.episodes[store.num_episodes:]
-        record = dict(store.attrs["import"])
-        invalid = dict(record.get("invalid_readings", {}))
-        committed, frames, writer = store.num_episodes, 0, BackgroundWriter()
-        try:
-            if progress:
-                progress(config.task, committed, total, 0, 0.0, "importing")
-            for episode in remaining:
-                # Lifting and FPS of this episode run while the previous one is compressed and written.
-                episode_arrays = episode_frames(plan, config, episode)
-                invalid[episode.name] = plan.invalid.get(episode.name, {})
-                committed += 1
-                writer.submit(store.append_episode, episode_arrays, episode.number, -1, attempts=committed,
-                              **{"import": {**record, "invalid_readings": dict(invalid)}})
-                frames += episode.length
+        with writer_lock(path):
+            store, repaired = open_task_store(
+                path, plan.layout(config), partial(_store_attrs, plan, config),
+                {"episodes": total, "max_attempts": total, "command": config.command()},
+                partial(_recorder, plan, config) if repair else None,
+            )
+            remaining = plan.episodes[store.num_episodes:]
+            record = dict(store.attrs["import"])
+            invalid = dict(record.get("invalid_readings", {}))
+            committed, frames, writer = store.num_episodes, 0, BackgroundWriter()
+            try:
                 if progress:
-                    progress(config.task, committed, total, frames, time.perf_counter() - start, "importing")
-            writer.submit(store.update_attrs, status=STATUS_COMPLETE)
-        finally:
-            writer.close()
+                    progress(config.task, committed, total, 0, 0.0, "importing")
+                for episode in remaining:
+                    # Lifting and FPS of this episode run while the previous one is compressed and written.
+                    episode_arrays = episode_frames(plan, config, episode)
+                    invalid[episode.name] = plan.invalid.get(episode.name, {})
+                    committed += 1
+                    writer.submit(store.append_episode, episode_arrays, episode.number, -1, attempts=committed,
+                                  **{"import": {**record, "invalid_readings": dict(invalid)}})
+                    frames += episode.length
+                    if progress:
+                        progress(config.task, committed, total, frames, time.perf_counter() - start, "importing")
+                writer.submit(store.update_attrs, status=STATUS_COMPLETE)
+            finally:
+                writer.close()
     report = TaskReport(config.task, total, store.num_episodes, store.num_episodes, frames, time.perf_counter() - start, str(store.path))
     masked = {name: counts for name, counts in plan.invalid.items() if any(counts.values())}
     if masked:

@@ -51,11 +51,12 @@ def replaced_path(path: str | os.PathLike) -> Path:
 
 
 # creating_path, repairing_path, replaced_path, and the creating_path of a repairing_path
-_LEFTOVER_SUFFIXES = (".zarr.creating", ".zarr.repairing", ".zarr.replaced", ".zarr.repairing.creating")
+_LEFTOVER_SUFFIXES = (".zarr.creating", ".zarr.repairing", ".zarr.replaced", ".zarr.repairing.creating", ".zarr.lock")
 
 
 def is_leftover(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is what a killed ``DemoStore.create`` or ``repair_store`` leaves."""
+    """Whether ``path`` is what a killed ``DemoStore.create`` or ``repair_store`` leaves, or a store's
+    writer lock file (``lock_path``)."""
     name = Path(path).name
     return name.startswith(".") and name.endswith(_LEFTOVER_SUFFIXES)
 

@@ -27,14 +27,17 @@ Damaged committed episodes are recorded again by ``lift3dvla.data.repair``.
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import os
 import re
 import shutil
+import socket
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numcodecs
 import numpy as np
@@ -78,6 +81,10 @@ class IncompleteStoreError(StoreError):
     """Collection started but has not finished."""
 
 
+class StoreBusyError(StoreError):
+    """Another process is writing the store (a collection, import or repair running now)."""
+
+
 @dataclass(frozen=True)
 class StoreLayout:
     """What one frame holds: sets the data arrays' shapes."""
@@ -112,6 +119,36 @@ class StoreLayout:
 def store_path(out: str | os.PathLike, task: str) -> Path:
     """Where a task's store lives: ``<out>/<task>.zarr``."""
     return Path(out) / f"{task}.zarr"
+
+
+def lock_path(path: str | os.PathLike) -> Path:
+    """The writer lock file of the store at ``path``: ``.<task>.zarr.lock`` beside it (kept, never deleted:
+    removing a lock file while another process waits on it would let two writers in)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.lock")
+
+
+@contextmanager
+def writer_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold the one-writer lock of the store at ``path`` while the block writes it; StoreBusyError at
+    once if another process holds it. Two writers would drop each other's temporary files and tails
+    (``truncate_uncommitted``); readers take no lock (they see only committed episodes)."""
+    lock = lock_path(path)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise StoreBusyError(
+                f"{path} is being written by {holder} (a collection, import or repair); nothing was changed. "
+                "Wait for it to finish, or stop it, and rerun"
+            ) from None
+        handle.truncate(0)
+        handle.write(f"pid {os.getpid()} on {socket.gethostname()}")
+        handle.flush()
+        yield  # closing the file releases the lock, also when the process is killed
 
 
 def creating_path(path: str | os.PathLike) -> Path:

@@ -18,6 +18,7 @@ import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo loads)
 from lift3dvla.cli import main
 from lift3dvla.data import ActionChunkDataModule, DemoStore, GeometryDataModule, IncompatibleStoreError, store_path
 from lift3dvla.data.importer import ImportConfig, import_episodes
+from lift3dvla.data.store import writer_lock
 from lift3dvla.geometry import crop_mask, farthest_point_sample, resample_indices
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -329,8 +330,11 @@ def test_a_killed_import_resumes_to_the_uninterrupted_store(tmp_path, monkeypatc
     for name in whole.array_names:
         np.testing.assert_array_equal(whole.read(name, slice(None)), resumed.read(name, slice(None)))
     # A rerun of a finished import writes nothing; other settings are refused, naming the field.
-    assert run(import_argv(source, tmp_path / "killed", *args), capsys)[0] == 0
-    assert DemoStore.open(path).num_frames == whole.num_frames
+    # (While other jobs may read the store: it takes no writer lock, and every byte stays.)
+    before = {file: file.read_bytes() for file in sorted(path.rglob("*")) if file.is_file()}
+    with writer_lock(path):
+        assert run(import_argv(source, tmp_path / "killed", *args), capsys)[0] == 0
+    assert {file: file.read_bytes() for file in sorted(path.rglob("*")) if file.is_file()} == before
     with pytest.raises(IncompatibleStoreError, match="num_points"):
         import_episodes(ImportConfig(str(source), "cube", str(tmp_path / "killed"), "opencv", num_points=8, crop_min=BOX[0], crop_max=BOX[1]))
 

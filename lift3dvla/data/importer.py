@@ -62,8 +62,8 @@ from lift3dvla.data.collect import (
     open_task_store,
     package_versions,
 )
-from lift3dvla.data.repair import Recording, finish_interrupted_repair
-from lift3dvla.data.store import STATUS_COMPLETE, StoreLayout, store_path, writer_lock
+from lift3dvla.data.repair import Recording, RepairReport, finish_interrupted_repair
+from lift3dvla.data.store import STATUS_COMPLETE, DemoStore, StoreLayout, store_path, writer_lock
 from lift3dvla.data.workers import BackgroundWriter
 from lift3dvla.envs.pointcloud import DEFAULT_CROP_BOX, DepthCrop, DepthView, camera_rays, fuse_views, sample_cloud
 
@@ -610,6 +610,38 @@ def _recorder(plan: ImportPlan, config: ImportConfig, first: int, last: int) -> 
     return None if episode is None else Recording(episode_frames(plan, config, episode), episode.number, -1, failed=0)
 
 
+def _write_remaining(plan: ImportPlan, config: ImportConfig, path: Path, progress: ImportProgressFn | None,
+                     repair: bool) -> tuple[DemoStore, RepairReport | None, int]:
+    """Open (or create, or repair) the store and commit the plan's episodes it lacks, one by one; the
+    store, the repair's report and the frames written."""
+    total = len(plan.episodes)
+    store, repaired = open_task_store(
+        path, plan.layout(config), partial(_store_attrs, plan, config),
+        {"episodes": total, "max_attempts": total, "command": config.command()},
+        partial(_recorder, plan, config) if repair else None,
+    )
+    record = dict(store.attrs["import"])
+    invalid = dict(record.get("invalid_readings", {}))
+    committed, frames, writer, start = store.num_episodes, 0, BackgroundWriter(), time.perf_counter()
+    try:
+        if progress:
+            progress(config.task, committed, total, 0, 0.0, "importing")
+        for episode in plan.episodes[store.num_episodes:]:
+            # Lifting and FPS of this episode run while the previous one is compressed and written.
+            episode_arrays = episode_frames(plan, config, episode)
+            invalid[episode.name] = plan.invalid.get(episode.name, {})
+            committed += 1
+            writer.submit(store.append_episode, episode_arrays, episode.number, -1, attempts=committed,
+                          **{"import": {**record, "invalid_readings": dict(invalid)}})
+            frames += episode.length
+            if progress:
+                progress(config.task, committed, total, frames, time.perf_counter() - start, "importing")
+        writer.submit(store.update_attrs, status=STATUS_COMPLETE)
+    finally:
+        writer.close()
+    return store, repaired, frames
+
+
 # (task, episodes done, episodes in all, frames this run, seconds this run, phase)
 ImportProgressFn = Callable[[str, int, int, int, float, str], None]
 
@@ -618,57 +650,34 @@ def import_episodes(config: ImportConfig, progress: ImportProgressFn | None = No
     """Import (or resume importing) ``config.source`` into ``<out>/<task>.zarr``. Everything is checked
     first (``scan``, then every remaining frame's depth and crop) and nothing is written before;
     episodes are then committed one by one (``DemoStore.append_episode``), so a kill keeps every whole
-    one and a rerun continues with the next."""
+    one and a rerun continues with the next; a rerun of a finished import writes nothing."""
     path = store_path(config.out, config.task)
     finish_interrupted_repair(path)
     check_output_dir(config, repair)
     start = time.perf_counter()
     with open_source(config.source) as source:
         plan = scan(source, config)
-        done = 0
+        done, existing = 0, None
         if path.exists() and not repair:
-            from lift3dvla.data.store import DemoStore
-
             existing = DemoStore.open(path, allow_incomplete=True)
             _check_resume(plan, existing, path)
             done = existing.num_episodes
         remaining = plan.episodes[done:]
         total = len(plan.episodes)
-        checked = [0]
+        if existing is not None and not remaining and existing.status == STATUS_COMPLETE:
+            store, repaired, frames = existing, None, 0  # finished: only read (jobs may be training on it)
+        else:
+            checked = [0]
 
-        def checking(frames: int) -> None:
-            checked[0] += 1
-            if progress:
-                progress(config.task, done + checked[0], total, 0, time.perf_counter() - start, "checking")
-
-        check_depth_and_crop(plan, config, remaining, checking)
-        Path(config.out).mkdir(parents=True, exist_ok=True)
-        with writer_lock(path):
-            store, repaired = open_task_store(
-                path, plan.layout(config), partial(_store_attrs, plan, config),
-                {"episodes": total, "max_attempts": total, "command": config.command()},
-                partial(_recorder, plan, config) if repair else None,
-            )
-            remaining = plan.episodes[store.num_episodes:]
-            record = dict(store.attrs["import"])
-            invalid = dict(record.get("invalid_readings", {}))
-            committed, frames, writer = store.num_episodes, 0, BackgroundWriter()
-            try:
+            def checking(frames: int) -> None:
+                checked[0] += 1
                 if progress:
-                    progress(config.task, committed, total, 0, 0.0, "importing")
-                for episode in remaining:
-                    # Lifting and FPS of this episode run while the previous one is compressed and written.
-                    episode_arrays = episode_frames(plan, config, episode)
-                    invalid[episode.name] = plan.invalid.get(episode.name, {})
-                    committed += 1
-                    writer.submit(store.append_episode, episode_arrays, episode.number, -1, attempts=committed,
-                                  **{"import": {**record, "invalid_readings": dict(invalid)}})
-                    frames += episode.length
-                    if progress:
-                        progress(config.task, committed, total, frames, time.perf_counter() - start, "importing")
-                writer.submit(store.update_attrs, status=STATUS_COMPLETE)
-            finally:
-                writer.close()
+                    progress(config.task, done + checked[0], total, 0, time.perf_counter() - start, "checking")
+
+            check_depth_and_crop(plan, config, remaining, checking)
+            Path(config.out).mkdir(parents=True, exist_ok=True)
+            with writer_lock(path):
+                store, repaired, frames = _write_remaining(plan, config, path, progress, repair)
     report = TaskReport(config.task, total, store.num_episodes, store.num_episodes, frames, time.perf_counter() - start, str(store.path))
     masked = {name: counts for name, counts in plan.invalid.items() if any(counts.values())}
     if masked:

@@ -701,7 +701,8 @@ def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
 def _measured_study(values: dict[str, list[float]], paper: dict, direction: str = "maximize",
                     starts: list[float] | None = None) -> optuna.Study:
     """An in-memory study as the runner leaves it: one trial per (point, seed) with the given values
-    (and, with ``starts``, seed i's objective at step 0 as the runner records it)."""
+    (and, with ``starts``, seed i's objective at step 0 as the runner records it); a value None is a
+    seed not run."""
     study = optuna.create_study(study_name="measured", direction=direction)
     study.set_user_attr("paper", paper)
     study.set_user_attr("definition", {"metric": "rollout/success_mean", "space": []})
@@ -710,6 +711,8 @@ def _measured_study(values: dict[str, list[float]], paper: dict, direction: str 
                      "seed": optuna.distributions.CategoricalDistribution(list(range(10)))}
     for label, seeds in values.items():
         for seed, value in enumerate(seeds):
+            if value is None:
+                continue
             metrics = {"rollout/success_mean": value} | ({"rollout/success_mean@step0": starts[seed]} if starts else {})
             study.add_trial(optuna.trial.create_trial(params={"point": label, "seed": seed}, distributions=distributions, value=value,
                                                       user_attrs={"point": label, "seed": seed, "metrics": {"pretrain": metrics}}))
@@ -741,6 +744,9 @@ def test_the_report_gives_each_points_gain_over_its_start_paired_by_seed():
     assert rows["0.2"]["gain_low"] > 0 > rows["0.6"]["gain_low"]  # 0.2 gains 0.05, 0.04, 0.05; 0.6 gains 0.01, 0.01, 0.03
     assert rows["0.2"]["ci_low"] < rows["0.6"]["mean"]  # over seeds alone 0.2's interval holds 0.6's mean
     text = "\n".join(ordering_statements(list(rows.values())))
+    # ... but 0.2 is above 0.6 in every seed: paired by seed (0.04, 0.03, 0.02) the difference is resolved.
+    assert ("is below our best 0.2 (0.823 [0.761, 0.886]) by more than the interval (0.2 - 0.6 paired over seeds 0, 1, 2: "
+            "+0.030 [+0.005, +0.055]): the paper's ordering does not hold") in text, text
     assert "our best point against the start (the objective at step 0, before training): +0.047 [" in text, text
     assert "by more than the interval: 0.2\n" in text + "\n", text
     assert "gain_low" in format_table(list(rows.values()))
@@ -748,6 +754,32 @@ def test_the_report_gives_each_points_gain_over_its_start_paired_by_seed():
     without = summarize(_measured_study({"0.2": [0.85]}, {}))
     assert without[0]["start"] == "" and without[0]["n_start"] == 0 and "gain" not in format_table(without)
     assert "start" not in "\n".join(ordering_statements(without))
+
+
+def test_paired_difference_is_the_paired_t_interval_over_common_seeds():
+    from scipy.stats import ttest_rel
+
+    from lift3dvla.sweeps.report import paired_difference, summarize
+
+    a, b = [0.71, 0.80, 0.66, 0.90], [0.70, 0.74, None, 0.81]  # b lacks seed 2: seeds 0, 1, 3 pair
+    rows = {r["point"]: r for r in summarize(_measured_study({"a": a, "b": b}, {}))}
+    difference = paired_difference(rows["a"], rows["b"])
+    reference = ttest_rel([0.71, 0.80, 0.90], [0.70, 0.74, 0.81]).confidence_interval()  # scipy's paired t test
+    assert difference["seeds"] == ["0", "1", "3"] and difference["mean"] == pytest.approx((0.01 + 0.06 + 0.09) / 3)
+    assert (difference["low"], difference["high"]) == pytest.approx((reference.low, reference.high))
+    assert paired_difference(rows["b"], rows["a"])["low"] == pytest.approx(-reference.high)
+    one = {r["point"]: r for r in summarize(_measured_study({"a": [0.5, 0.6, None], "b": [None, 0.7, 0.8]}, {}))}
+    assert paired_difference(one["a"], one["b"])["low"] is None  # one common seed: no interval
+
+
+def test_points_with_intervals_but_one_common_seed_are_not_compared():
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    rows = summarize(_measured_study({"1x1": [0.50, 0.52, None], "4x4": [None, 0.80, 0.82]}, {"1x1": 82.5, "4x4": 87.7}))
+    assert all(r["ci_low"] != "" for r in rows)  # each point alone has an interval
+    text = "\n".join(ordering_statements(rows))
+    assert "4x4 above 1x1 (paper: 87.7 vs 82.5): not resolved, without intervals to compare" in text, text
+    assert "paired over seeds 1: +0.280)" in text, text
 
 
 def test_each_point_gets_the_t_interval_of_its_seeds():

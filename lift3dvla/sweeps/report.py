@@ -3,7 +3,8 @@ across seeds, beside the paper's number for that point (from the sweep file's ``
 %); for rollout trials also the pooled success rate of every seed's rollouts with its Wilson 95%
 interval; where the trials logged the objective at step 0 too (a screening's probe of the untrained
 encoder), that start and each point's gain over it (paired per seed, with its interval); and whether
-the paper's ordering of the points holds, stated from those intervals. A two-level sweep's studies say
+the paper's ordering of the points holds, stated from the interval of their difference paired by seed
+(over rollouts: from the Wilson intervals). A two-level sweep's studies say
 their level, and the confirmation why each point was chosen."""
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, pa
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
            "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen",
-           "n_start", "start", "gain", "gain_low", "gain_high")
+           "n_start", "start", "gain", "gain_low", "gain_high", "seed_values")
 # The intervals a statement can compare points by: (value, low, high, count) columns of a row.
 OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 
@@ -36,6 +37,21 @@ def seed_interval(values: list[float], level: float = 0.95) -> tuple[float, floa
 
     mean, half = statistics.fmean(values), t.ppf(0.5 + level / 2, len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
     return mean - half, mean + half
+
+
+def paired_difference(a: dict, b: dict) -> dict | None:
+    """Row ``a``'s objective minus row ``b``'s over the seeds both completed (their ``seed_values``):
+    ``n``, ``seeds``, ``mean`` and the t interval (``low``, ``high``; None below two common seeds). A
+    seed fixes the starting weights and the data order, which every point shares: pairing cancels
+    them, so a difference shows with fewer seeds than the points' own intervals need."""
+    values_a, values_b = json.loads(a["seed_values"] or "{}"), json.loads(b["seed_values"] or "{}")
+    seeds = sorted(set(values_a) & set(values_b), key=int)
+    if not seeds:
+        return None
+    differences = [values_a[seed] - values_b[seed] for seed in seeds]
+    interval = seed_interval(differences)
+    return {"n": len(seeds), "seeds": seeds, "mean": statistics.fmean(differences),
+            "low": interval[0] if interval else None, "high": interval[1] if interval else None}
 
 
 def load_study(name: str, storage: str) -> optuna.Study:
@@ -103,7 +119,8 @@ def summarize(study: optuna.Study) -> list[dict]:
     rows = []
     for label in order:
         point_trials = trials.get(label, [])  # none yet for a paper point not measured
-        values = [t.value for t in point_trials if t.state == TrialState.COMPLETE]
+        complete = [t for t in point_trials if t.state == TrialState.COMPLETE]
+        values = [t.value for t in complete]
         interval = seed_interval(values)
         rows.append({
             "sweep": study.study_name, "point": label, "params": json.dumps(params.get(label, grid_points.get(label, {})), sort_keys=True),
@@ -114,6 +131,7 @@ def summarize(study: optuna.Study) -> list[dict]:
             "failed": sum(t.state == TrialState.FAIL for t in point_trials), "metric": definition.get("metric", ""),
             **rollout_interval(point_trials), "level": definition.get("level", ""), "chosen": ", ".join(chosen.get(label, [])),
             **start_gain(point_trials, definition.get("metric", "")),
+            "seed_values": json.dumps({str(t.user_attrs["seed"]): t.value for t in complete if "seed" in t.user_attrs}) if complete else "",
         })
     return rows
 
@@ -137,18 +155,37 @@ def _measure(over: str) -> str:
 
 
 def _without_interval(over: str, *rows: dict) -> bool:
-    """Whether any of ``rows`` lacks an interval (one seed, or no rollouts)."""
-    return any(row[OVER[over][1]] == "" for row in rows)
+    """Whether ``rows`` cannot be compared: over rollouts, one lacks rollouts; over seeds, the two
+    share fewer than two seeds (no interval of their paired difference)."""
+    if over == "rollouts":
+        return any(row[OVER[over][1]] == "" for row in rows)
+    difference = paired_difference(*rows)
+    return difference is None or difference["low"] is None
 
 
 def _compare(better: dict, worse: dict, maximize: bool, over: str = "seeds") -> str:
-    """Whether ``better`` beats ``worse`` by more than their intervals (they do not overlap): "holds",
-    "reversed" or "not resolved"."""
-    _, low, high, _ = OVER[over]
+    """Whether ``better`` beats ``worse`` by more than the interval: "holds", "reversed" or "not
+    resolved". Over seeds the interval is that of their difference paired by seed (it excludes 0 or
+    not); over rollouts their Wilson intervals must not overlap."""
     if _without_interval(over, better, worse):
         return "not resolved"
+    if over == "seeds":
+        difference = paired_difference(better, worse)
+        above, below = (difference["low"] > 0, difference["high"] < 0) if maximize else (difference["high"] < 0, difference["low"] > 0)
+        return "holds" if above else "reversed" if below else "not resolved"
+    _, low, high, _ = OVER[over]
     above = lambda a, b: a[low] > b[high] if maximize else a[high] < b[low]  # noqa: E731
     return "holds" if above(better, worse) else "reversed" if above(worse, better) else "not resolved"
+
+
+def _paired(a: dict, b: dict, over: str) -> str:
+    """``a`` minus ``b`` paired by seed, for a statement: " (a - b paired over seeds 0, 1, 2: +0.030
+    [+0.005, +0.055])"; nothing over rollouts or without common seeds."""
+    difference = paired_difference(a, b) if over == "seeds" else None
+    if difference is None:
+        return ""
+    interval = f" [{difference['low']:+.3f}, {difference['high']:+.3f}]" if difference["low"] is not None else ""
+    return f" ({a['point']} - {b['point']} paired over seeds {', '.join(difference['seeds'])}: {difference['mean']:+.3f}{interval})"
 
 
 def ordering_statements(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> list[str]:
@@ -181,27 +218,28 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     best = by_label[paper_point]
     if best is ours:
         statements.append(f"the paper's best point {_point(best, over)} is our best too")
-    elif _compare(ours, best, maximize, over) == "holds":  # ours has the best value: never "reversed"
+    elif _compare(ours, best, maximize, over) == "holds":
         statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
-                          "the intervals: the paper's ordering does not hold")
+                          f"the interval{_paired(ours, best, over)}: the paper's ordering does not hold")
     elif _without_interval(over, best, ours):
         statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
-                          "intervals to compare: not resolved against the paper")
-    else:
-        statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}: "
-                          "not resolved against the paper")
+                          f"intervals to compare{_paired(ours, best, over)}: not resolved against the paper")
+    else:  # paired, ours can even be below it in some seeds: then "within" too
+        statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}"
+                          f"{_paired(ours, best, over)}: not resolved against the paper")
     if len(numeric) >= 2:
         worst = min(numeric, key=numeric.get)
         if worst not in by_label:
             return statements + [f"the paper's worst point {worst} has no {_measure(over)} yet: {paper_point} against it "
                                  "is not checked"]
-        pair = f"({_point(best, over)} vs {_point(by_label[worst], over)})"
+        pair = f"({_point(best, over)} vs {_point(by_label[worst], over)}){_paired(best, by_label[worst], over)}"
         gap = f"{paper_point} above {worst} (paper: {numeric[paper_point]:g} vs {numeric[worst]:g})"
-        overlap = "without intervals to compare" if _without_interval(over, best, by_label[worst]) else "the intervals overlap"
+        overlap = ("without intervals to compare" if _without_interval(over, best, by_label[worst])
+                   else "the paired interval holds 0" if over == "seeds" else "the intervals overlap")
         statements.append({
-            "holds": f"{gap}: holds, by more than the intervals {pair}",
+            "holds": f"{gap}: holds, by more than the interval {pair}",
             "not resolved": f"{gap}: not resolved, {overlap} {pair}",
-            "reversed": f"{gap}: reversed, {worst} is above by more than the intervals {pair}",
+            "reversed": f"{gap}: reversed, {worst} is above by more than the interval {pair}",
         }[_compare(best, by_label[worst], maximize, over)])
     return statements
 

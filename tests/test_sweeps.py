@@ -832,6 +832,39 @@ def test_a_screening_reports_every_grid_point_and_a_confirmation_only_its_own():
         assert [r["n_seeds"] for r in rows] == [2 if r["point"] == "0.4" else 0 for r in rows]
 
 
+COMPONENTS_PAPER = {"rgb": 68.2, "static": 85.8, "full": 88.6}
+COMPONENTS_SPACE = [{"name": "component", "choices": {
+    "rgb": {"stages": ["finetune", "evaluate"], "finetune": {"model.init_args.observation": "rgb"}},  # no pretraining
+    "static": {"pretrain": {"model.init_args.objective": "static"}}, "full": {"pretrain": {"model.init_args.objective": "full"}}}}]
+
+
+def _components_study(level: str) -> optuna.Study:
+    study = _measured_study({"static": [0.83, 0.84, 0.82], "full": [0.80, 0.82, 0.79]}, COMPONENTS_PAPER)
+    stages = ["pretrain"] if level == "screening" else ["pretrain", "finetune", "evaluate"]
+    study.set_user_attr("definition", {"metric": "probe/mean/object", "space": COMPONENTS_SPACE, "level": level, "stages": stages})
+    return study
+
+
+def test_a_screening_leaves_out_the_points_it_does_not_run_and_the_paper_compares_the_rest(tmp_path, capsys):
+    from lift3dvla.sweeps.report import ordering_statements, points_not_run, summarize
+
+    confirmation, screening = _components_study("confirmation"), _components_study("screening")
+    assert [r["point"] for r in summarize(confirmation)] == ["rgb", "static", "full"] and points_not_run(confirmation) == []
+    assert [r["point"] for r in summarize(screening)] == ["static", "full"] and points_not_run(screening) == ["rgb"]
+    # At the screening the paper's worst point is the worst it runs: full (88.6) against static (85.8),
+    # below it in every seed (-0.03, -0.02, -0.03).
+    text = "\n".join(ordering_statements(summarize(screening)))
+    assert "full above static (paper: 88.6 vs 85.8): reversed" in text and "rgb" not in text, text
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    stored = optuna.create_study(study_name="components", storage=url, direction="maximize")
+    for key, value in screening.user_attrs.items():
+        stored.set_user_attr(key, value)
+    for trial in screening.trials:
+        stored.add_trial(trial)
+    assert report_main(["components", "--storage", url]) == 0
+    assert "; not run at this level: rgb)" in capsys.readouterr().out
+
+
 def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     from lift3dvla.sweeps.report import ordering_statements, summarize
 

@@ -243,11 +243,13 @@ def report_main(argv: list[str]) -> int:
 def _report(name: str, study, rows: list[dict], markdown: bool = False) -> str:
     """The printed report: what the columns are, the table, the ordering statements (over seeds, and over
     pooled rollouts where there are some); ``markdown``: the same as Markdown, for docs and notebooks."""
-    from lift3dvla.sweeps.report import format_table, ordering_statements
+    from lift3dvla.sweeps.report import format_table, ordering_statements, points_not_run
 
     rollouts = any(r["episodes"] for r in rows)
+    not_run = points_not_run(study)
     header = (f"study {name}{_level(study)} ({rows[0]['metric'] if rows else 'no trials yet'}; paper: METHOD.md, % success; "
-              "ci: 95% t interval over seeds" + ("; wilson: 95% interval of every seed's rollouts pooled" if rollouts else "") + ")")
+              "ci: 95% t interval over seeds" + ("; wilson: 95% interval of every seed's rollouts pooled" if rollouts else "")
+              + (f"; not run at this level: {', '.join(not_run)}" if not_run else "") + ")")
     direction = study.direction.name.lower()
     parts = [header, format_table(rows, markdown), "\n".join(f"- {line}" for line in ordering_statements(rows, direction))]
     if rollouts:

@@ -19,7 +19,7 @@ import optuna
 from optuna.trial import TrialState
 
 from lift3dvla.evaluation.intervals import wilson_interval
-from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, paper_numbers, point_label
+from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, paper_numbers, point_label, point_stages
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
            "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen",
@@ -97,10 +97,22 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
             "gain_low": interval[0] if interval else "", "gain_high": interval[1] if interval else ""}
 
 
+def points_not_run(study: optuna.Study) -> list[str]:
+    """The grid points the study's level does not run (at a screening: the choices without pretraining,
+    such as the RGB baseline), from its stored definition; they get no row, also where the paper has them."""
+    definition = study.user_attrs.get("definition", {})
+    if "stages" not in definition:  # a study stored before its definition held them
+        return []
+    grid = tuple(Param(**p) for p in definition.get("space", []))
+    stages, level = tuple(definition["stages"]), definition.get("level")
+    return [point_label(p) for p in grid_params(grid) if not point_stages(grid, p, stages, level)]
+
+
 def summarize(study: optuna.Study) -> list[dict]:
     """One row per point that has trials or a number in the paper, and at a screening (which runs the
-    whole grid) per grid point, in the sweep's grid order (then any other sampled points). A point not
-    measured yet has ``n_seeds`` 0, so the table shows what is still to run."""
+    whole grid) per grid point, in the sweep's grid order (then any other sampled points); not the
+    points this level does not run (``points_not_run``). A point not measured yet has ``n_seeds`` 0,
+    so the table shows what is still to run."""
     definition = study.user_attrs.get("definition", {})
     paper = study.user_attrs.get("paper", {})
     chosen = study.user_attrs.get("chosen", {})
@@ -112,10 +124,11 @@ def summarize(study: optuna.Study) -> list[dict]:
         if label is not None:
             trials.setdefault(label, []).append(t)
             params.setdefault(label, {k: v for k, v in t.params.items() if k != "seed"})
-    grid_points = {point_label(p): p for p in grid_params(grid)}
+    not_run = set(points_not_run(study))
+    grid_points = {point_label(p): p for p in grid_params(grid) if point_label(p) not in not_run}
     screening = definition.get("level") == "screening"
     order = [p for p in grid_points if screening or p in trials or p in paper] + [p for p in trials if p not in grid_points]
-    order += [p for p in paper if p not in order]
+    order += [p for p in paper if p not in order and p not in not_run]
     rows = []
     for label in order:
         point_trials = trials.get(label, [])  # none yet for a paper point not measured

@@ -120,20 +120,17 @@ class Sweep:
 
     def point(self, params: dict[str, Any]) -> Point:
         """The point of the given Optuna params (seed excluded)."""
-        stages, overrides = self.stages, {s: list(self.overrides.get(s, {}).items()) for s in STAGES}
+        overrides = {s: list(self.overrides.get(s, {}).items()) for s in STAGES}
         for p in self.space:
             value = params[p.name]
             if p.choices is not None:
-                choice = p.choices[value]
-                stages = tuple(choice.get("stages", stages))
                 for stage in STAGES:
-                    overrides[stage] += list((choice.get(stage) or {}).items())
+                    overrides[stage] += list((p.choices[value].get(stage) or {}).items())
             else:
                 if p.labels is not None:
                     value = p.values[p.labels.index(value)]
                 overrides[p.stage].append((p.key, value))
-        if self.level == "screening":  # a choice without pretraining (the RGB baseline) has nothing to probe
-            stages = tuple(s for s in stages if s in SCREENING_STAGES)
+        stages = point_stages(self.space, params, self.stages, self.level)
         return Point(point_label(params), dict(params), stages, {s: overrides[s] for s in stages})
 
     def grid_points(self) -> list[Point]:
@@ -416,6 +413,16 @@ def _selectors(points: Any, sweep: Sweep) -> tuple[str, ...]:
     if "paper" in map(str, points) and paper_best(sweep.paper) is None:
         raise SweepError("confirmation.points: 'paper' needs the paper's best point in the file's `paper` mapping, which has none")
     return tuple(dict.fromkeys(map(str, points)))
+
+
+def point_stages(space: tuple[Param, ...], params: dict[str, Any], stages: tuple[str, ...], level: str | None) -> tuple[str, ...]:
+    """The stages the point ``params`` runs: the last of its choices that names its own ``stages`` (the
+    RGB baseline: no pretraining), else ``stages``; at a screening the pretraining alone, so a choice
+    without it is not run there (it has nothing to probe). The report reads a stored study's points the same way."""
+    for p in space:
+        if p.choices is not None:
+            stages = tuple(p.choices[params[p.name]].get("stages", stages))
+    return tuple(s for s in stages if s in SCREENING_STAGES) if level == "screening" else tuple(stages)
 
 
 def _possible_stages(params: tuple[Param, ...], stages: tuple[str, ...], level: str | None = None) -> set[str]:

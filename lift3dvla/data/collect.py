@@ -293,10 +293,15 @@ def _finished_report(config: CollectConfig, task: str, path: Path) -> TaskReport
         return None
     store = DemoStore.open(path, allow_incomplete=True)
     attempts = int(store.attrs["attempts"])
-    done = store.num_episodes >= config.episodes
-    if store.status != (STATUS_COMPLETE if done else STATUS_SHORT) or not (done or attempts >= config.max_attempts):
+    nothing_to_try = store.num_episodes >= config.episodes or attempts >= config.max_attempts
+    if store.status != _final_status(store.num_episodes, config) or not nothing_to_try:
         return None
     return _task_report(config, task, store, attempts, frames=0, seconds=0.0)
+
+
+def _final_status(kept: int, config: CollectConfig) -> str:
+    """The status a collection that stopped with ``kept`` episodes leaves its store in."""
+    return STATUS_COMPLETE if kept >= config.episodes else STATUS_SHORT
 
 
 def _task_report(config: CollectConfig, task: str, store: DemoStore, attempts: int, frames: int, seconds: float) -> TaskReport:
@@ -365,7 +370,7 @@ def _collect_episodes(config: CollectConfig, task: str, env: MetaWorldPointCloud
                 writer.submit(store.update_attrs, attempts=attempts)
             if progress:
                 progress(task, kept, attempts - kept, frames, time.perf_counter() - start)
-        writer.submit(store.update_attrs, status=STATUS_COMPLETE if kept >= config.episodes else STATUS_SHORT)
+        writer.submit(store.update_attrs, status=_final_status(kept, config))
     finally:
         writer.close()
     return _task_report(config, task, store, attempts, frames, time.perf_counter() - start)

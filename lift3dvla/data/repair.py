@@ -50,7 +50,7 @@ def replaced_path(path: str | os.PathLike) -> Path:
     return path.with_name(f".{path.name}.replaced")
 
 
-# creating_path, repairing_path, replaced_path, and the creating_path of a repairing_path
+# creating_path, repairing_path, replaced_path, the creating_path of a repairing_path, and lock_path
 _LEFTOVER_SUFFIXES = (".zarr.creating", ".zarr.repairing", ".zarr.replaced", ".zarr.repairing.creating", ".zarr.lock")
 
 

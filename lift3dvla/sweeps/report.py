@@ -237,7 +237,7 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     elif _without_interval(over, best, ours):
         statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
                           f"intervals to compare{_paired(ours, best, over)}: not resolved against the paper")
-    else:  # paired, ours can even be below it in some seeds: then "within" too
+    else:  # not resolved; where the two have different seeds, the paired difference shown may even favour the paper's
         statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}"
                           f"{_paired(ours, best, over)}: not resolved against the paper")
     if len(numeric) >= 2:

@@ -204,6 +204,25 @@ def test_a_second_writer_is_refused_and_changes_nothing(small_store_dir, tmp_pat
     assert_whole(DemoStore.open(path), 4)
 
 
+def test_a_repair_swapping_in_its_copy_is_left_to_finish(small_store_dir, tmp_path, capsys):
+    # Another process's repair between the two renames of its swap (the store set aside, the whole copy
+    # not yet moved in) holds the lock: finishing "its interrupted swap" then would race its next rename.
+    out = tmp_path / "out"
+    path = copy_store(store_path(small_store_dir, "reach"), out.mkdir() or out)
+    replaced, copy = replaced_path(path), repairing_path(path)
+    os.replace(path, replaced)
+    shutil.copytree(replaced, copy)
+    before = (files(replaced), files(copy))
+    with writer_lock(path):
+        assert cli(["collect", "--episodes", "3", "--out", str(out), *SMALL_FLAGS]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is being written by pid" in err and "reach.zarr" in err
+    assert not path.exists() and (files(replaced), files(copy)) == before
+    # Its holder killed (the lock released): the rerun finishes the swap, then the store is complete as it was.
+    assert cli(["collect", "--episodes", "3", "--out", str(out), *SMALL_FLAGS]) == 0
+    assert not replaced.exists() and not copy.exists() and files(path) == before[1]
+
+
 def test_rejections_and_retry_limit(tmp_path, capsys):
     # Reach cannot succeed within 10 steps: every attempt is rejected until the limit (2 per episode).
     code = cli(["collect", "--episodes", "2", "--out", str(tmp_path), "--max-steps", "10", "--attempts-per-episode", "2", *SMALL_FLAGS])

@@ -8,7 +8,7 @@ original order, so the copy holds what an uninterrupted collection holds. The da
 untouched until the copy is whole; then it is renamed to ``replaced_path``, the copy to the store's
 path, and the damaged store is deleted. A killed repair leaves the damaged store and a partial copy
 (the next repair continues the copy), or the swap half done (finished by
-``finish_interrupted_repair``, which collection calls first).
+``finish_interrupted_repair``, which collection and import call first, under the store's writer lock).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from lift3dvla.data.store import (
     check_format,
     collection_command,
     stored_chunk_rows,
+    writer_lock,
 )
 
 log = logging.getLogger(__name__)
@@ -306,10 +307,18 @@ def _swap_in(copy_path: Path, path: Path) -> None:
 
 def finish_interrupted_repair(path: str | os.PathLike) -> None:
     """Complete the swap of a ``repair_store`` killed while putting its copy in place: the copy is
-    whole by then, so it takes ``path``; then the damaged store set aside is deleted."""
+    whole by then, so it takes ``path``; then the damaged store set aside is deleted. Under the
+    store's writer lock: a repair still swapping is not finished by someone else (StoreBusyError)."""
     path = Path(path)
+    if replaced_path(path).exists():
+        with writer_lock(path):
+            _finish_swap(path)
+
+
+def _finish_swap(path: Path) -> None:
+    """``finish_interrupted_repair``'s work, by a caller that holds the writer lock."""
     replaced = replaced_path(path)
-    if not replaced.exists():
+    if not replaced.exists():  # finished meanwhile by whoever held the lock
         return
     if not path.exists():  # killed between the two renames of _swap_in
         copy = repairing_path(path)
@@ -327,10 +336,11 @@ def repair_store(path: str | os.PathLike, record: Recorder) -> tuple[DemoStore, 
     ``record(seed, seed)`` from its recorded seed (where the seed itself was lost: the first
     success among the seeds between its neighbours'), in the original order. An undamaged store is
     only opened. The copy is swapped in once whole (module docstring), so a kill loses nothing
-    intact. CorruptStoreError, naming ``path``, where the store cannot be repaired.
+    intact. CorruptStoreError, naming ``path``, where the store cannot be repaired. The caller holds
+    the store's writer lock (``writer_lock``).
     """
     path = Path(path)
-    finish_interrupted_repair(path)
+    _finish_swap(path)  # the caller holds the writer lock (collect_task, the importer's _write_remaining)
     damage = inspect_damage(path)
     if not damage.damaged:
         log.info("%s: no committed episode is damaged; nothing to repair", path)

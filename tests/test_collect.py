@@ -295,6 +295,20 @@ def test_sigkill_mid_write_then_rerun_gives_exactly_n_whole_episodes(small_store
         np.testing.assert_array_equal(store.read(name, slice(0, small_store.num_frames)), small_store.read(name, slice(None)), err_msg=name)
 
 
+def drain_zarr_writes() -> None:
+    """Wait for the writes zarr's event loop still has in flight. Killed, raised in one write, stops the
+    creation but not its sibling writes (a real kill stops those too); one landing in the leftover while
+    the rerun's create removes it failed that create with ContainsGroupError, now and then."""
+    import asyncio
+
+    from zarr.core.sync import sync
+
+    async def others() -> None:
+        await asyncio.gather(*(task for task in asyncio.all_tasks() if task is not asyncio.current_task()), return_exceptions=True)
+
+    sync(others())
+
+
 def test_a_store_is_whole_or_absent_whenever_its_creation_is_killed(small_store, tmp_path, monkeypatch):
     from lift3dvla.data import store as store_module
     from lift3dvla.data.store import creating_path
@@ -323,6 +337,7 @@ def test_a_store_is_whole_or_absent_whenever_its_creation_is_killed(small_store,
             finished = True
         except Killed:
             finished = False
+            drain_zarr_writes()
         monkeypatch.undo()
         if finished:
             break

@@ -223,7 +223,7 @@ def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch):
             "--set", "pretrain.trainer.max_steps=7", "--set", "evaluate.episodes=3"]
     assert sweep_main(argv) == 0
     out = capsys.readouterr().out
-    assert "2 trials (2 points x 1 seeds)" in out and "point 0.6" not in out
+    assert "2 trials (2 points x 1 seeds)" in out and "point 0.6" not in out and "screening's best" not in out
     assert "point 0.2 (paper: -; chosen as --points): trial 0 seed 1" in out and out.count("--trainer.max_steps=7") == 2
     assert out.count("--episodes 3") == 2
     path, level = ROOT / "sweeps/mask_ratio.yaml", "confirmation"

@@ -77,7 +77,8 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
         cells = sweep.cells()
         chosen = {point.label for point, _ in cells}
         print(f"{len(cells)} trials ({len(chosen)} points x {len(cells) // max(len(chosen), 1)} seeds):")
-    if sweep.level == "confirmation" and "best" in sweep.selectors and not any(
+    by_hand = any("--points" in reasons for reasons in sweep.chosen.values())  # the selectors are not used then
+    if sweep.level == "confirmation" and "best" in sweep.selectors and not by_hand and not any(
             REASONS["best"] in reasons for reasons in sweep.chosen.values()):
         print(f"  (and the screening's best point, once the study {sweep.screening_study!r} has a complete trial)")
     numbers = {}

@@ -957,6 +957,27 @@ def test_the_confirmation_rolls_out_the_screenings_best_the_papers_and_the_ends(
     assert sweep.only_points == tuple(expect) and [p.label for p, _ in sweep.cells()] == [p for p in expect for _ in (0, 1)]
 
 
+def test_a_confirmations_reasons_follow_the_screenings_best_across_runs(tmp_path):
+    from dataclasses import replace
+
+    from lift3dvla.sweeps.spec import BY_HAND, EARLIER_BEST
+
+    sweep = load_sweep(two_level_sweep(tmp_path, tmp_path), level="confirmation")
+    storage = open_storage(f"sqlite:///{tmp_path / 'optuna.db'}")
+    ends = {"0.3": ["grid end"], "0.5": ["paper's best"], "0.75": ["grid end"]}
+    runs = [{"0.5": [BY_HAND]},  # picked by hand, then the whole level twice, the best having moved
+            {**ends, "0.4": ["screening's best"]},
+            {**ends, "0.6": ["screening's best"]}]
+    for chosen in runs:
+        study = open_study(replace(sweep, chosen=chosen), storage)
+    assert open_study(sweep, storage).user_attrs["chosen"] == {**ends, "0.4": [EARLIER_BEST], "0.6": ["screening's best"]}
+    study = open_study(replace(sweep, chosen={"0.4": ["screening's best"]}), storage)  # and back
+    assert study.user_attrs["chosen"] == {**ends, "0.4": ["screening's best"], "0.6": [EARLIER_BEST]}
+    # By hand the best does not move, and a point a selector chose keeps its reason.
+    study = open_study(replace(sweep, chosen={"0.6": [BY_HAND], "0.3": [BY_HAND]}), storage)
+    assert study.user_attrs["chosen"] == {**ends, "0.4": ["screening's best"], "0.6": [EARLIER_BEST]}
+
+
 def test_confirmation_points_follow_the_files_selectors(tmp_path):
     from lift3dvla.sweeps.levels import confirm
 

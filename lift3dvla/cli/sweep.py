@@ -25,7 +25,7 @@ from pathlib import Path
 
 from lift3dvla.parsing import OneLineArgumentParser
 from lift3dvla.sweeps import SweepError, load_sweep
-from lift3dvla.sweeps.spec import LEVELS, REASONS, parse_set, sweep_levels
+from lift3dvla.sweeps.spec import BY_HAND, LEVELS, REASONS, parse_set, sweep_levels
 
 log = logging.getLogger("lift3dvla.sweeps")
 
@@ -77,7 +77,7 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
         cells = sweep.cells()
         chosen = {point.label for point, _ in cells}
         print(f"{len(cells)} trials ({len(chosen)} points x {len(cells) // max(len(chosen), 1)} seeds):")
-    by_hand = any("--points" in reasons for reasons in sweep.chosen.values())  # the selectors are not used then
+    by_hand = any(BY_HAND in reasons for reasons in sweep.chosen.values())  # the selectors are not used then
     if sweep.level == "confirmation" and "best" in sweep.selectors and not by_hand and not any(
             REASONS["best"] in reasons for reasons in sweep.chosen.values()):
         print(f"  (and the screening's best point, once the study {sweep.screening_study!r} has a complete trial)")
@@ -182,7 +182,7 @@ def _check(args: argparse.Namespace, sweep, url: str):
 
         sweep = confirm(sweep, url, required=not args.dry_run)
     elif sweep.level == "confirmation":  # picked by hand: no screening needed
-        sweep = replace(sweep, chosen={label: ["--points"] for label in sweep.only_points})
+        sweep = replace(sweep, chosen={label: [BY_HAND] for label in sweep.only_points})
     build_pruner(sweep.pruner)
     points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
     validate(sweep, points)

@@ -37,6 +37,27 @@ LEVEL_KEYS = {"screening": ("objective", "seeds"), "confirmation": ("stages", "o
 SCREENING_STAGES = ("pretrain",)  # the stage whose FeatureProbe callback logs probe/<feature>/<target>
 SELECTORS = ("best", "paper", "ends")  # the confirmation's points, besides grid labels
 REASONS = {"best": "screening's best", "paper": "paper's best", "ends": "grid end"}  # why a point is confirmed
+EARLIER_BEST = "an earlier screening's best"  # the best moved since this point's trials ran
+BY_HAND = "--points"
+
+
+def merged_reasons(stored: dict[str, list[str]], now: dict[str, list[str]]) -> dict[str, list[str]]:
+    """Why each point of a confirmation study was rolled out, over all its runs: this run's reasons
+    (``now``) with the stored ones. The screening's best moves while its seeds complete, so a point
+    that was the best and no longer is keeps its trials as EARLIER_BEST; BY_HAND is kept only for a
+    point no selector chose."""
+    best_now = next((label for label, reasons in now.items() if REASONS["best"] in reasons), None)
+    merged = {}
+    for label in {**stored, **now}:
+        old = [EARLIER_BEST if reason == REASONS["best"] and best_now not in (None, label) else reason
+               for reason in stored.get(label, [])]
+        reasons = list(dict.fromkeys([*now.get(label, []), *old]))
+        if REASONS["best"] in reasons and EARLIER_BEST in reasons:  # the best again
+            reasons.remove(EARLIER_BEST)
+        if BY_HAND in reasons and len(reasons) > 1:
+            reasons.remove(BY_HAND)
+        merged[label] = reasons
+    return merged
 
 
 class SweepError(ValueError):

@@ -16,7 +16,7 @@ import optuna
 import sqlalchemy
 
 from lift3dvla.errors import first_line
-from lift3dvla.sweeps.spec import Sweep, SweepError
+from lift3dvla.sweeps.spec import Sweep, SweepError, merged_reasons
 
 DEFAULT_RUNS = Path("runs/sweeps")
 _THREAD_LOCK = threading.Lock()
@@ -153,7 +153,7 @@ def open_study(sweep: Sweep, storage: optuna.storages.RDBStorage) -> optuna.Stud
                 f"(differs in: {', '.join(fields)}); name another study (--study NAME or `study:` in the file) "
                 f"or delete it: optuna delete-study --study-name {sweep.study} --storage {redact(storage.url)}")
         # Report metadata may be edited between runs; a confirmation's chosen points add up over its runs.
-        chosen = {**study.user_attrs.get("chosen", {}), **sweep.chosen}
+        chosen = merged_reasons(study.user_attrs.get("chosen", {}), sweep.chosen)
         for key, value in {"paper": sweep.paper, "plot": sweep.plot, "description": sweep.description,
                            "sweep_file": sweep.path, "space": [p.name for p in sweep.space], "level": sweep.level,
                            "screening_study": sweep.screening_study, "chosen": chosen}.items():

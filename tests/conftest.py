@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+from pathlib import Path
+
 import pytest
 
 import lift3dvla.envs  # noqa: F401  (rendering set-up before anything imports MuJoCo)
 from lift3dvla.data.collect import CollectConfig, collect
+from lift3dvla.data.repair import repairing_path, replaced_path
 from lift3dvla.data.store import DemoStore, store_path
 
 # A fast store: 3 reach episodes of 64-point clouds, no images.
@@ -15,6 +20,15 @@ SMALL = {"tasks": ("reach",), "episodes": 3, "num_points": 64, "rgb": False}
 def small_config(out, **overrides) -> CollectConfig:
     """The config of the ``small_store`` fixture, written to ``out`` (tests rerun and extend it)."""
     return CollectConfig(out=str(out), **{**SMALL, **overrides})
+
+
+def halfway_swapped(path: Path) -> tuple[Path, Path]:
+    """The store at ``path`` as a repair leaves it between the two renames of its swap: set aside, its
+    whole copy not yet moved in. Returns (the set-aside store, the copy)."""
+    replaced, copy = replaced_path(path), repairing_path(path)
+    os.replace(path, replaced)
+    shutil.copytree(replaced, copy)
+    return replaced, copy
 
 
 @pytest.fixture(scope="session")

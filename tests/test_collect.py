@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import small_config
+from conftest import halfway_swapped, small_config
 
 from lift3dvla.cli import main as cli
 from lift3dvla.data.collect import CollectConfig, check_output_dir, collect
@@ -209,9 +209,7 @@ def test_a_repair_swapping_in_its_copy_is_left_to_finish(small_store_dir, tmp_pa
     # not yet moved in) holds the lock: finishing "its interrupted swap" then would race its next rename.
     out = tmp_path / "out"
     path = copy_store(store_path(small_store_dir, "reach"), out.mkdir() or out)
-    replaced, copy = replaced_path(path), repairing_path(path)
-    os.replace(path, replaced)
-    shutil.copytree(replaced, copy)
+    replaced, copy = halfway_swapped(path)
     before = (files(replaced), files(copy))
     with writer_lock(path):
         assert cli(["collect", "--episodes", "3", "--out", str(out), *SMALL_FLAGS]) == 2

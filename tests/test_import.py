@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import halfway_swapped
 
 import lift3dvla.envs  # noqa: F401  (rendering set-up before MuJoCo loads)
 from lift3dvla.cli import main
@@ -341,18 +342,11 @@ def test_a_killed_import_resumes_to_the_uninterrupted_store(tmp_path, monkeypatc
 
 def test_an_import_leaves_a_repair_swapping_in_its_copy_to_finish(tmp_path, capsys):
     # As for collection (tests/test_collect.py): another process's repair between its two renames holds the lock.
-    import os
-    import shutil
-
-    from lift3dvla.data.repair import repairing_path, replaced_path
-
     source = write_file(tmp_path / "two.hdf5", {f"demo_{i}": rgbd_episode(i, frames=2) for i in range(2)})
     args = ["--camera-convention", "opencv", "--num-points", "16", *BOX_FLAGS]
     assert run(import_argv(source, tmp_path / "out", *args), capsys)[0] == 0
     path = store_path(tmp_path / "out", "cube")
-    replaced, copy = replaced_path(path), repairing_path(path)
-    os.replace(path, replaced)
-    shutil.copytree(replaced, copy)
+    replaced, copy = halfway_swapped(path)
     with writer_lock(path):
         code, out = run(import_argv(source, tmp_path / "out", *args), capsys)
     assert code == 2 and len(out.strip().splitlines()) == 1 and "is being written by pid" in out, out

@@ -969,7 +969,7 @@ def test_a_confirmations_reasons_follow_the_screenings_best_across_runs(tmp_path
             {**ends, "0.4": ["screening's best"]},
             {**ends, "0.6": ["screening's best"]}]
     for chosen in runs:
-        study = open_study(replace(sweep, chosen=chosen), storage)
+        open_study(replace(sweep, chosen=chosen), storage)
     assert open_study(sweep, storage).user_attrs["chosen"] == {**ends, "0.4": [EARLIER_BEST], "0.6": ["screening's best"]}
     study = open_study(replace(sweep, chosen={"0.4": ["screening's best"]}), storage)  # and back
     assert study.user_attrs["chosen"] == {**ends, "0.4": ["screening's best"], "0.6": [EARLIER_BEST]}

@@ -77,9 +77,9 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
         cells = sweep.cells()
         chosen = {point.label for point, _ in cells}
         print(f"{len(cells)} trials ({len(chosen)} points x {len(cells) // max(len(chosen), 1)} seeds):")
-    by_hand = any(BY_HAND in reasons for reasons in sweep.chosen.values())  # the selectors are not used then
-    if sweep.level == "confirmation" and "best" in sweep.selectors and not by_hand and not any(
-            REASONS["best"] in reasons for reasons in sweep.chosen.values()):
+    reasons = {reason for point_reasons in sweep.chosen.values() for reason in point_reasons}
+    # The best is not known yet, unless it is chosen already or the points are picked by hand (no selectors then).
+    if sweep.level == "confirmation" and "best" in sweep.selectors and not reasons & {REASONS["best"], BY_HAND}:
         print(f"  (and the screening's best point, once the study {sweep.screening_study!r} has a complete trial)")
     numbers = {}
     for n, (point, seed) in enumerate(cells):

@@ -57,8 +57,11 @@ before_encoder() {
     --model.init_args.encoder.init_args.faces outside --model.init_args.encoder.init_args.scratch_grid axis
 }
 probe_before() { probe before runs/gcmae-cpu/before/checkpoints/encoder.pt; }
-screening_encoder() {  # screening_encoder STUDY PARAM VALUE SEED: the encoder.pt of that screening trial, once COMPLETE
+screening_encoder() {  # screening_encoder STUDY PARAM VALUE SEED: the encoder.pt of that screening trial, once COMPLETE;
+  # on a machine without that trial's runs/ (the study travels as a committed snapshot, the runs do not) the
+  # trial's recorded pretrain command runs again into the same directory first (resumable: ckpt_path last)
   "$PYTHON" - "$@" <<'PY'
+import subprocess
 import sys
 from pathlib import Path
 
@@ -66,15 +69,32 @@ import optuna
 
 study, param, value, seed = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
 optuna.logging.set_verbosity(optuna.logging.WARNING)
-trials = optuna.load_study(study_name=study, storage="sqlite:///runs/sweeps/optuna.db").trials
+screening = optuna.load_study(study_name=study, storage="sqlite:///runs/sweeps/optuna.db")
+trials = screening.trials
 done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE
         and t.params.get(param) == value and t.params.get("seed") == seed]
 if not done:  # an encoder.pt is written at every checkpoint, so a running trial's is not the trial's result
     sys.exit(f"{study}: no COMPLETE trial with {param}={value}, seed {seed} yet (scripts/results_ablations.sh runs it)")
-encoder = Path(done[-1].user_attrs["log_dir"]) / "pretrain" / "checkpoints" / "encoder.pt"
-if not encoder.is_file():  # the study travels as a committed snapshot, the trials' runs/ do not
-    sys.exit(f"{study}: trial {done[-1].number} ({param}={value}, seed {seed}) is COMPLETE but {encoder} is not on "
-             "this machine: name another encoder file")
-print(encoder)
+command = done[-1].user_attrs["config"]["pretrain"]
+flags = dict(arg[2:].split("=", 1) for arg in command if arg.startswith("--") and "=" in arg)
+log_dir = Path(*(flags[f"trainer.logger.init_args.{key}"] for key in ("save_dir", "name", "version")))
+encoder, rebuilding = log_dir / "checkpoints" / "encoder.pt", log_dir / "REBUILDING"
+if not encoder.is_file() or rebuilding.is_file():  # REBUILDING: a rebuild was cut off, its encoder.pt is partial
+    print(f"{study}: trial {done[-1].number}'s {encoder} is {'partial' if encoder.is_file() else 'not on this machine'}: "
+          f"running its pretrain again (log: {log_dir}.log)", file=sys.stderr)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    rebuilding.touch()
+    with open(f"{log_dir}.log", "a") as out:
+        if subprocess.run([sys.executable, "-m", "lift3dvla.cli", *command, "--ckpt_path", "last"],
+                          stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode:
+            sys.exit(f"{study}: rebuilding trial {done[-1].number}'s encoder failed; see {log_dir}.log")
+    rebuilding.unlink()
+    # the same command and seed, but not always the same numbers (bf16 or float32, as this CPU allows)
+    from lift3dvla.sweeps.stages import scalars
+    metric = screening.user_attrs["definition"]["metric"]
+    recorded, rebuilt = done[-1].user_attrs["metrics"]["pretrain"].get(metric), scalars(log_dir).get(metric)
+    print(f"{study}: trial {done[-1].number}'s encoder rebuilt: {metric} {rebuilt} (the trial's: {recorded})",
+          file=sys.stderr)
+print(encoder.resolve())  # absolute, as the trials record their log_dir
 PY
 }

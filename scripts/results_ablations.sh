@@ -10,7 +10,9 @@
 #      CONFIRM_TASK collected with RGB into runs/data/confirm-rgb (the components' RGB baseline needs
 #      images; the paper13 stores have none), the same seeds as paper13's;
 #   3. layers x stride: the 16-layer CPU VLA on VLA_TASKS with one stage-1 encoder, $ENCODER: by default the
-#      mask-ratio screening's COMPLETE trial at 0.6, seed 0 (the CPU preset's own mask ratio and seed).
+#      mask-ratio screening's COMPLETE trial at 0.6, seed 0 (the CPU preset's own mask ratio and seed), pretrained
+#      again from the trial's recorded command when this machine lacks its runs/ (resumable; the rebuilt probe
+#      score is printed beside the recorded one: bf16 and float32 CPUs give close, not equal, numbers).
 # The studies live in runs/sweeps/optuna.db; a snapshot of it, $RESULTS_OUT/optuna.db (SQLite's online backup,
 # taken after each study and whenever `SNAPSHOT_ONLY=1 bash scripts/results_ablations.sh` runs beside a sweep, which
 # also writes every study's report so far),

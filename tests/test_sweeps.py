@@ -1097,6 +1097,42 @@ def test_a_confirmation_fine_tunes_the_encoder_its_screening_pretrained(small_st
     assert "stage_reused_from" not in ran.user_attrs and (Path(ran.user_attrs["log_dir"]) / "pretrain/checkpoints/encoder.pt").is_file()
 
 
+@pytest.mark.slow  # three subprocess fits
+def test_a_screening_encoder_missing_here_is_pretrained_again_from_its_trials_command(small_store_dir, tmp_path, monkeypatch, stages_in_process):
+    """scripts/representation_rows.sh's ``screening_encoder`` (layers x stride's stage-1 encoder): on a machine
+    with the study's snapshot but not its runs/, the trial's recorded pretrain reruns, resumably, into its own dir."""
+    monkeypatch.chdir(tmp_path)
+    path = two_level_sweep(tmp_path, small_store_dir, "rebuild",
+                           screening={"objective": {"metric": "probe/mean/hand", "direction": "maximize"}})
+    assert sweep_main([str(path), "--level", "screening", "--points", "0.5", "--seeds", "0"]) == 0
+    (trial,) = trials_of("rebuild-cpu-screen", f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}")
+    pretrain = Path(trial.user_attrs["log_dir"]) / "pretrain"
+    shutil.rmtree(trial.user_attrs["log_dir"])  # as on a machine that has the snapshot only
+
+    def screening_encoder() -> subprocess.CompletedProcess:
+        command = f"source {ROOT / 'scripts/representation_rows.sh'}; screening_encoder rebuild-cpu-screen mask_ratio 0.5 0"
+        return subprocess.run(["bash", "-c", command], cwd=tmp_path, env={**os.environ, "PYTHON": sys.executable},
+                              capture_output=True, text=True, timeout=600)
+
+    rebuilt = screening_encoder()
+    encoder = (pretrain / "checkpoints/encoder.pt").resolve()
+    assert rebuilt.returncode == 0 and rebuilt.stdout.strip() == str(encoder) and encoder.is_file(), rebuilt.stderr
+    recorded = trial.user_attrs["metrics"]["pretrain"]["probe/mean/hand"]
+    assert "probe/mean/hand" in rebuilt.stderr and f"(the trial's: {recorded})" in rebuilt.stderr
+    assert not (pretrain / "REBUILDING").exists()
+    log = Path(f"{pretrain}.log")
+    fitted = log.read_text()
+
+    again = screening_encoder()  # done: reused, nothing runs
+    assert again.returncode == 0 and again.stdout.strip() == str(encoder) and log.read_text() == fitted, again.stderr
+
+    (pretrain / "REBUILDING").touch()  # a rebuild cut off: it runs again, from the fit's last.ckpt
+    resumed = screening_encoder()
+    assert resumed.returncode == 0 and resumed.stdout.strip() == str(encoder), resumed.stderr
+    assert len(log.read_text()) > len(fitted) and "Restoring states from the checkpoint" in log.read_text()[len(fitted):]
+    assert not (pretrain / "REBUILDING").exists()
+
+
 def _rollout_study(rollouts: dict[str, list[tuple[int, int]]], paper: dict) -> optuna.Study:
     """An in-memory confirmation study: per point, (successes, episodes) of each seed's trial."""
     study = optuna.create_study(study_name="confirm", direction="maximize")

@@ -26,7 +26,10 @@ from optuna.trial import TrialState
 
 from lift3dvla.cli.sweep import main as sweep_main
 from lift3dvla.cli.sweep import report_main
+from lift3dvla.sweeps.report import machines_statement
+from lift3dvla.sweeps.runner import this_machine
 from lift3dvla.sweeps.storage import open_storage, open_study
+from lift3dvla.training.precision import cpu_bf16_support
 from lift3dvla.sweeps.spec import load_sweep, sweep_levels
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -442,6 +445,24 @@ def test_a_point_another_study_computed_is_recorded_from_it(small_store_dir, tmp
     assert preset_depth.value == preset_mask.value and preset_depth.user_attrs["log_dir"] == preset_mask.user_attrs["log_dir"]
     assert not (tmp_path / f"runs/sweeps/depths-cpu/trial_{preset_depth.number}/pretrain").exists()  # nothing ran
     assert "reused_from" not in deeper.user_attrs and (tmp_path / f"runs/sweeps/depths-cpu/trial_{deeper.number}/pretrain").is_dir()
+    assert deeper.user_attrs["machine"] == this_machine() and this_machine()["cpu_bf16"] == cpu_bf16_support().native
+    assert preset_depth.user_attrs["machine"] == preset_mask.user_attrs["machine"]  # where its numbers were computed
+
+
+def test_a_point_reused_from_a_trial_without_a_machine_says_not_recorded(small_store_dir, tmp_path, monkeypatch, stages_in_process):
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{tmp_path / 'runs/sweeps/optuna.db'}"
+    masks = tiny_sweep(tmp_path, small_store_dir, "older", space={
+        "mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.6]}})
+    with monkeypatch.context() as before:  # a sweep from before trials recorded their machine
+        before.setattr("lift3dvla.sweeps.runner.this_machine", lambda: None)
+        assert sweep_main([str(masks)]) == 0
+    depths = tiny_sweep(tmp_path, small_store_dir, "newer", space={
+        "decoder_depth": {"stage": "pretrain", "key": "model.init_args.decoder_depth", "values": [1]}})  # the tiny preset's
+    assert sweep_main([str(depths)]) == 0
+    (reused,) = trials_of("newer-cpu", url)
+    assert "reused_from" in reused.user_attrs and reused.user_attrs["machine"] is None
+    assert "1 not recorded" in machines_statement(optuna.load_study(study_name="newer-cpu", storage=url))
 
 
 def test_a_failing_trial_is_recorded_and_the_next_one_runs(small_store_dir, tmp_path, capsys, monkeypatch, stages_in_process):
@@ -877,6 +898,28 @@ def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     worst_one_seed = "\n".join(ordering_statements(summarize(_measured_study({"1": [0.3], "16": [0.4]}, {"1": 84.3, "16": 87.2}))))
     assert "16 above 1 (paper: 87.2 vs 84.3): not resolved, without intervals to compare" in worst_one_seed, worst_one_seed
     assert ordering_statements([]) == ["no point has a completed trial yet"]
+
+
+def test_the_report_names_the_trials_trained_in_float32_and_counts_those_without_a_machine(tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = optuna.create_study(study_name="mixed", storage=url, direction="maximize")
+    machines = {0: {"cpu_bf16": True, "gpu": None, "torch": "2"}, 1: {"cpu_bf16": False, "gpu": None, "torch": "2"},
+                2: {"cpu_bf16": False, "gpu": "NVIDIA H100", "torch": "2"}}  # bf16 CPU, float32 CPU, GPU
+    for trial in _measured_study({"a": [0.5, 0.52, 0.51], "b": [0.8, 0.82, None]}, {}).trials:
+        seed = trial.user_attrs["seed"]
+        if not (trial.user_attrs["point"] == "b" and seed == 0):  # b s0: from before machines were recorded
+            trial.user_attrs["machine"] = machines[seed]
+        study.add_trial(trial)
+    assert machines_statement(study) == ("machines: of 5 complete trials 2 trained in float32 on a CPU without bf16 (a s1, b s1), "
+                                         "2 in bf16-mixed or on a GPU, 1 not recorded (run before trials recorded their machine)")
+    assert report_main(["mixed", "--storage", url]) == 0
+    assert machines_statement(study) in capsys.readouterr().out
+    uniform = optuna.create_study(study_name="uniform", storage=url, direction="maximize")
+    for trial in _measured_study({"a": [0.5, 0.52]}, {}).trials:  # every trial recorded, none in float32: nothing to say
+        trial.user_attrs["machine"] = machines[0]
+        uniform.add_trial(trial)
+    assert machines_statement(uniform) is None
+    assert report_main(["uniform", "--storage", url]) == 0 and "machines:" not in capsys.readouterr().out
 
 
 def test_sweep_report_prints_the_intervals_and_the_statements(tmp_path, capsys):

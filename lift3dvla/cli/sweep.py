@@ -244,7 +244,7 @@ def report_main(argv: list[str]) -> int:
 def _report(name: str, study, rows: list[dict], markdown: bool = False) -> str:
     """The printed report: what the columns are, the table, the ordering statements (over seeds, and over
     pooled rollouts where there are some); ``markdown``: the same as Markdown, for docs and notebooks."""
-    from lift3dvla.sweeps.report import format_table, ordering_statements, points_not_run
+    from lift3dvla.sweeps.report import format_table, machines_statement, ordering_statements, points_not_run
 
     rollouts = any(r["episodes"] for r in rows)
     not_run = points_not_run(study)
@@ -256,4 +256,7 @@ def _report(name: str, study, rows: list[dict], markdown: bool = False) -> str:
     if rollouts:
         parts += ["pooled rollouts (Wilson intervals):",
                   "\n".join(f"- {line}" for line in ordering_statements(rows, direction, over="rollouts"))]
+    machines = machines_statement(study)
+    if machines:
+        parts.append(machines)
     return "\n\n".join(parts) if markdown else "\n".join(parts)

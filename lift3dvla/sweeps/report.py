@@ -97,6 +97,22 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
             "gain_low": interval[0] if interval else "", "gain_high": interval[1] if interval else ""}
 
 
+def machines_statement(study: optuna.Study) -> str | None:
+    """Which COMPLETE trials trained in float32 on a CPU without bfloat16 (the CPU presets' ``Bf16WhereSupported``
+    runs bf16-mixed elsewhere: close, not equal numbers), and how many ran before trials recorded their
+    ``machine``; None where every trial is recorded and none ran in float32."""
+    complete = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]
+    machines = [t.user_attrs.get("machine") for t in complete]
+    float32 = [f"{t.user_attrs.get('point')} s{t.user_attrs.get('seed')}" for t, m in zip(complete, machines)
+               if m and not m["cpu_bf16"] and not m["gpu"]]
+    unrecorded = sum(not m for m in machines)
+    if not (float32 or unrecorded):
+        return None
+    return (f"machines: of {len(complete)} complete trials {len(float32)} trained in float32 on a CPU without bf16"
+            + (f" ({', '.join(float32)})" if float32 else "") + f", {len(complete) - len(float32) - unrecorded} in "
+            f"bf16-mixed or on a GPU, {unrecorded} not recorded (run before trials recorded their machine)")
+
+
 def points_not_run(study: optuna.Study) -> list[str]:
     """The grid points the study's level does not run (at a screening: the choices without pretraining,
     such as the RGB baseline), from its stored definition; they get no row, also where the paper has them."""

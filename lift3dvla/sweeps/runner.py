@@ -14,10 +14,12 @@ Likewise a point's first stage, when it is ``pretrain`` and a COMPLETE trial ran
 with the same inputs (``stage_key``: a screening trial) and its ``encoder.pt`` is on this machine, is
 taken from that trial (``stage_reused_from``): a confirmation fine-tunes the encoders its screening
 pretrained (GC-MAE fits are deterministic for a seed) instead of pretraining each point again.
+Each trial records its ``machine`` (``this_machine``: bf16 or float32 on CPU, GPU, torch).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -143,7 +145,7 @@ class Run:
         self.storage.record_heartbeat(trial._trial_id)
         for key, value in {"cell": cell_key({**point.params, "seed": seed}), "point": point.label, "seed": seed,
                            "run": self.run_id, "log_dir": str((self.save_dir / f"trial_{trial.number}").resolve()),
-                           "reuse_key": reuse_key(self.sweep, point, seed)}.items():
+                           "reuse_key": reuse_key(self.sweep, point, seed), "machine": this_machine()}.items():
             trial.set_user_attr(key, value)
 
     def _complete_trials(self, key: str):
@@ -203,7 +205,8 @@ class Run:
                 study_name, done = donor
                 metrics.update(done.user_attrs.get("metrics", {}))
                 commands.update(done.user_attrs.get("config", {}))
-                info.update(reused_from=f"{study_name} trial {done.number}", log_dir=done.user_attrs.get("log_dir", ""))
+                info.update(reused_from=f"{study_name} trial {done.number}", log_dir=done.user_attrs.get("log_dir", ""),
+                            machine=done.user_attrs.get("machine"))  # where its numbers were computed
                 log.info("%s: computed already by %s trial %d; recorded from it", prefix, study_name, done.number)
             else:
                 stage_donors = {}
@@ -286,6 +289,19 @@ def _heartbeat(storage: optuna.storages.RDBStorage, trial_id: int, stop: threadi
             storage.record_heartbeat(trial_id)
         except Exception as error:  # a database hiccup must not kill the trial; the next beat retries
             log.warning("heartbeat of trial %d failed: %s", trial_id, error)
+
+
+@functools.cache
+def this_machine() -> dict:
+    """What a trial's numbers depend on beyond its config (the report names the trials it sets apart): whether
+    the CPU has bfloat16 instructions (the CPU presets' ``Bf16WhereSupported`` trains in bf16-mixed there, in
+    float32 elsewhere), the GPU, torch's version."""
+    import torch
+
+    from lift3dvla.training.precision import cpu_bf16_support
+
+    return {"cpu_bf16": cpu_bf16_support().native, "torch": torch.__version__,
+            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
 
 def usable_cores() -> int:

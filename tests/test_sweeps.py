@@ -574,6 +574,55 @@ def test_a_trial_failed_as_stale_says_so(small_store_dir, tmp_path, capsys, monk
     assert "trial 0 was left running by a sweep that stopped" in out and "this run: 2 completed, 0 pruned, 0 failed" in out
 
 
+def test_a_cut_off_trials_fit_goes_on_from_its_last_checkpoint(small_store_dir, tmp_path, capsys, monkeypatch, stages_in_process):
+    """The cell of a trial a killed sweep left with a fit's last.ckpt (here: a fit stopped at step 1 of 2)
+    runs again from that checkpoint, in a copy: the failed trial keeps its files, the new one gets the
+    earlier part's TensorBoard events (the probe at step 0) and its recorded command is the one from the start."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from lift3dvla.cli import main as cli_main
+    from lift3dvla.sweeps.runner import cell_key, reuse_key
+    from lift3dvla.sweeps.stages import fit_args
+
+    monkeypatch.chdir(tmp_path)
+    path = tiny_sweep(tmp_path, small_store_dir, "cut", space={
+        "mask_ratio": {"stage": "pretrain", "key": "model.init_args.mask_ratio", "values": [0.5]}})
+    sweep = load_sweep(path)
+    point = sweep.point({"mask_ratio": 0.5})
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    storage = open_storage(url, heartbeat=1)
+    study = open_study(sweep, storage)
+    study.enqueue_trial({"mask_ratio": 0.5, "seed": 0})  # as the runner claims a cell
+    killed = study.ask()
+    storage.record_heartbeat(killed._trial_id)
+    killed_dir = tmp_path / "runs/sweeps/cut-cpu/trial_0"
+    for key, value in {"cell": cell_key({"mask_ratio": 0.5, "seed": 0}), "point": "0.5", "run": "killed", "seed": 0,
+                       "reuse_key": reuse_key(sweep, point, 0), "log_dir": str(killed_dir)}.items():
+        killed.set_user_attr(key, value)
+    partial = fit_args(sweep, point, "pretrain", seed=0, save_dir="runs/sweeps/cut-cpu", trial=0, trial_id=killed._trial_id, encoder=None)
+    assert cli_main(partial + ["--trainer.max_steps=1", "--trainer.val_check_interval=1"]) == 0  # as if killed after step 1
+    assert (killed_dir / "pretrain/checkpoints/last.ckpt").is_file()
+    time.sleep(3.5)  # three missed beats of 1 s
+    assert sweep_main([str(path), "--storage", url, "--heartbeat", "1"]) == 0
+    stale, rerun = trials_of("cut-cpu", url)
+    assert stale.state == TrialState.FAIL and rerun.state == TrialState.COMPLETE, rerun.user_attrs
+    assert rerun.user_attrs["resumed_from"] == "trial 0" and "goes on from the checkpoints of trial 0" in capsys.readouterr().out
+    log = (Path(rerun.user_attrs["log_dir"]) / "pretrain.log").read_text()
+    assert "--ckpt_path" in log and "--ckpt_path" not in " ".join(rerun.user_attrs["config"]["pretrain"])
+
+    def probes(path: Path) -> list[float]:  # the hand probe's R^2, in the order logged
+        return [s.value for s in EventAccumulator(str(path)).Reload().Scalars("probe/mean/hand")]
+
+    cut_off = probes(killed_dir / "pretrain")  # the untrained encoder's, then after its one step
+    resumed = [probes(e) for e in (Path(rerun.user_attrs["log_dir"]) / "pretrain").glob("events.*")
+               if not (killed_dir / "pretrain" / e.name).exists()]
+    assert len(resumed) == 1 and len(cut_off) == 2 and cut_off[0] != cut_off[1]
+    assert resumed[0][0] == cut_off[1]  # its first probe saw the cut-off fit's last weights: it did not start over
+    metrics = rerun.user_attrs["metrics"]["pretrain"]
+    assert metrics["probe/mean/hand@step0"] == pytest.approx(cut_off[0])  # the report's start: the untrained encoder
+    assert (killed_dir / "pretrain/checkpoints/last.ckpt").is_file()  # copied, not moved
+
+
 def test_a_pruned_trial_is_recorded_as_pruned(small_store_dir, tmp_path, monkeypatch, stages_in_process):
     # No rollout success reaches 2.0: ThresholdPruner prunes at the first report, inside the fit.
     space = {"lr": {"stage": "finetune", "key": "model.init_args.lr", "values": [1e-3]}}

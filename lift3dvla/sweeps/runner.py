@@ -14,7 +14,8 @@ Likewise a point's first stage, when it is ``pretrain`` and a COMPLETE trial ran
 with the same inputs (``stage_key``: a screening trial) and its ``encoder.pt`` is on this machine, is
 taken from that trial (``stage_reused_from``): a confirmation fine-tunes the encoders its screening
 pretrained (GC-MAE fits are deterministic for a seed) instead of pretraining each point again.
-Each trial records its ``machine`` (``this_machine``: bf16 or float32 on CPU, GPU, torch).
+A cell whose earlier trial a killed sweep cut off (failed as stale) goes on from that trial's last
+checkpoints where they are on this machine (``resumed_from``). Each trial records its ``machine`` (``this_machine``: bf16 or float32 on CPU, GPU, torch).
 """
 
 from __future__ import annotations
@@ -174,6 +175,16 @@ class Run:
                 return log_dir, done.user_attrs["metrics"][stage], command, f"{name} trial {done.number}"
         return None
 
+    def _cut_off(self, key: str) -> optuna.trial.FrozenTrial | None:
+        """This study's latest trial with this ``reuse_key`` (the same stages, configs and seed) that a killed
+        sweep left (failed as stale) with a fit's ``last.ckpt`` on this machine: its fits go on from there."""
+        for old in sorted(self.study.get_trials(deepcopy=False, states=(TrialState.FAIL,)), key=lambda t: -t.number):
+            old_dir = Path(old.user_attrs.get("log_dir", ""))
+            if (old.user_attrs.get("reuse_key") == key and old.user_attrs.get("error", "").startswith(STALE)
+                    and any((old_dir / stage / "checkpoints" / "last.ckpt").is_file() for stage in FIT_STAGES)):
+                return old
+        return None
+
     def worker(self, name: str, threads: int | None = None) -> None:
         beat = self.storage.heartbeat_interval
         while self._take_budget():
@@ -209,6 +220,14 @@ class Run:
                             machine=done.user_attrs.get("machine"))  # where its numbers were computed
                 log.info("%s: computed already by %s trial %d; recorded from it", prefix, study_name, done.number)
             else:
+                if (cut_off := self._cut_off(self.storage.get_trial_user_attrs(trial._trial_id)["reuse_key"])) is not None:
+                    old_dir = Path(cut_off.user_attrs["log_dir"])
+                    fits = [stage for stage in FIT_STAGES if (old_dir / stage).is_dir()]
+                    for stage in fits:  # copies: the failed trial keeps its files
+                        shutil.copytree(old_dir / stage, trial_dir / stage)
+                    info["resumed_from"] = f"trial {cut_off.number}"
+                    log.info("%s: goes on from the checkpoints of trial %d, which a killed sweep cut off (%s)",
+                             prefix, cut_off.number, ", ".join(fits))
                 stage_donors = {}
 
                 def reuse(stage: str) -> tuple[Path, dict[str, float], list[str]] | None:
@@ -255,11 +274,15 @@ class Run:
         log.info("%s: %s in %.0f s, %s", prefix, state.name, time.time() - start, outcome)
 
 
+STALE = "stale:"  # how the error of a trial failed as stale begins
+FIT_STAGES = ("pretrain", "finetune")  # the stages with checkpoints to go on from
+
+
 def fail_stale_trials(study: optuna.Study, storage: optuna.storages.RDBStorage, run_id: str) -> list[int]:
     """``optuna.storages.fail_stale_trials``, with an ``error`` user attribute on each trial it fails;
     the numbers of those trials. Called under the claim lock, so no other worker fails them meanwhile."""
     silent = storage.grace_period or 2 * storage.heartbeat_interval
-    error = (f"stale: no heartbeat for {silent} s, the sweep process running it was killed or lost; "
+    error = (f"{STALE} no heartbeat for {silent} s, the sweep process running it was killed or lost; "
              f"failed by run {run_id}, which runs its cell again")
     failed = []
     for trial_id in storage._get_stale_trial_ids(study._study_id):  # what Optuna's own fail_stale_trials reads

@@ -200,6 +200,8 @@ def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, t
     """Run the point's stages in order, filling in each stage's metrics and command as it goes (so a
     failed trial still records what it ran). ``reuse(stage)`` may hand over a pretrain stage another
     trial ran with the same inputs: (its log directory, its metrics, its command); it is then not run.
+    A fit stage whose directory already holds a ``last.ckpt`` resumes from it (``Run`` copies there the
+    fits of a trial a killed sweep cut off).
     ``threads``: each stage process's torch threads (``stage_env``)."""
     trial_dir = save_dir / f"trial_{trial}"
     encoder = ckpt = None
@@ -218,7 +220,11 @@ def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, t
             continue
         commands[stage] = fit_args(sweep, point, stage, seed=seed, save_dir=str(save_dir), trial=trial,
                                    trial_id=trial_id, encoder=encoder)
-        run_stage(stage, commands[stage], trial_dir / f"{stage}.log", storage, threads)
+        # A fit whose last.ckpt is here already (copied from the trial a killed sweep cut off) goes on from it;
+        # the command recorded is the one that reproduces it from the start.
+        last = log_dir / "checkpoints" / "last.ckpt"
+        resume = ["--ckpt_path", str(last)] if last.is_file() else []
+        run_stage(stage, commands[stage] + resume, trial_dir / f"{stage}.log", storage, threads)
         metrics[stage] = scalars(log_dir)
         checkpoints = log_dir / "checkpoints"
         if stage == "pretrain":

@@ -890,6 +890,22 @@ def test_a_paper_point_not_measured_yet_is_named_not_replaced_by_a_measured_one(
     assert "is our best too" in text and "the paper's worst point 1 has no completed trial yet" in text, text
 
 
+def test_each_step_of_the_papers_ranking_between_measured_points_is_stated():
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    paper = {"rgb": 68.2, "2ml": 81.2, "static": 85.8, "full": 88.6}  # static: not measured, so full's neighbour is 2ml
+    ours = {"rgb": [0.18, 0.28, 0.04], "2ml": [0.42, 0.40, 0.38], "full": [0.26, 0.30, 0.22]}
+    text = "\n".join(ordering_statements(summarize(_measured_study(ours, paper))))
+    assert text.count("full above rgb (paper: 88.6 vs 68.2): not resolved") == 1, text  # the ends, stated once
+    assert "step of the paper's order: 2ml above rgb (paper: 81.2 vs 68.2): not resolved, the paired interval holds 0" in text, text
+    assert "step of the paper's order: full above 2ml (paper: 88.6 vs 81.2): reversed, 2ml is above by more than the interval" in text, text
+    assert text.count("step of the paper's order") == 2 and "static" not in text, text
+    # The paper's best not measured yet: the steps between the points that are still say where its ranking holds.
+    text = "\n".join(ordering_statements(summarize(_measured_study({"rgb": ours["rgb"], "2ml": [0.62, 0.70, 0.58]}, paper))))
+    assert "the paper's best point full has no completed trial yet" in text, text
+    assert "step of the paper's order: 2ml above rgb (paper: 81.2 vs 68.2): holds, by more than the interval" in text, text
+
+
 def test_a_screening_reports_every_grid_point_and_a_confirmation_only_its_own():
     from lift3dvla.sweeps.report import summarize
 

@@ -220,8 +220,8 @@ def _paired(a: dict, b: dict, over: str) -> str:
 def ordering_statements(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> list[str]:
     """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals
     (``over``: "seeds", the t interval of the mean over seeds, or "rollouts", the Wilson interval of
-    the pooled rollouts): the paper's best point against ours, and the paper's best against its worst
-    (where it gives numbers), each over the paper's whole mapping: a paper point not measured yet is
+    the pooled rollouts): the paper's best point against ours, the paper's best against its worst
+    (where it gives numbers) and each step of the paper's ranking between measured neighbours, each over the paper's whole mapping: a paper point not measured yet is
     named as such, never replaced by the best measured one. The paper's numbers are success rates: higher
     is better whatever our objective's direction. A point whose paper entry is text ("best") is its best point."""
     _, _, _, count = OVER[over]
@@ -242,35 +242,46 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     paper_point = paper_best(papers)
     if paper_point is None:
         return statements + ["the paper gives no number for a measured point: no ordering to check"]
+    worst = min(numeric, key=numeric.get) if len(numeric) >= 2 else None
     if paper_point not in by_label:
-        return statements + [f"the paper's best point {paper_point} has no {_measure(over)} yet: no ordering to check"]
-    best = by_label[paper_point]
-    if best is ours:
-        statements.append(f"the paper's best point {_point(best, over)} is our best too")
-    elif _compare(ours, best, maximize, over) == "holds":
-        statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
-                          f"the interval{_paired(ours, best, over)}: the paper's ordering does not hold")
-    elif _without_interval(over, best, ours):
-        statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
-                          f"intervals to compare{_paired(ours, best, over)}: not resolved against the paper")
-    else:  # not resolved; where the two have different seeds, the paired difference shown may even favour the paper's
-        statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}"
-                          f"{_paired(ours, best, over)}: not resolved against the paper")
-    if len(numeric) >= 2:
-        worst = min(numeric, key=numeric.get)
-        if worst not in by_label:
-            return statements + [f"the paper's worst point {worst} has no {_measure(over)} yet: {paper_point} against it "
-                                 "is not checked"]
-        pair = f"({_point(best, over)} vs {_point(by_label[worst], over)}){_paired(best, by_label[worst], over)}"
-        gap = f"{paper_point} above {worst} (paper: {numeric[paper_point]:g} vs {numeric[worst]:g})"
-        overlap = ("without intervals to compare" if _without_interval(over, best, by_label[worst])
-                   else "the paired interval holds 0" if over == "seeds" else "the intervals overlap")
-        statements.append({
-            "holds": f"{gap}: holds, by more than the interval {pair}",
-            "not resolved": f"{gap}: not resolved, {overlap} {pair}",
-            "reversed": f"{gap}: reversed, {worst} is above by more than the interval {pair}",
-        }[_compare(best, by_label[worst], maximize, over)])
+        statements.append(f"the paper's best point {paper_point} has no {_measure(over)} yet: it is not compared with ours")
+    else:
+        best = by_label[paper_point]
+        if best is ours:
+            statements.append(f"the paper's best point {_point(best, over)} is our best too")
+        elif _compare(ours, best, maximize, over) == "holds":
+            statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
+                              f"the interval{_paired(ours, best, over)}: the paper's ordering does not hold")
+        elif _without_interval(over, best, ours):
+            statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
+                              f"intervals to compare{_paired(ours, best, over)}: not resolved against the paper")
+        else:  # not resolved; where the two have different seeds, the paired difference shown may even favour the paper's
+            statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}"
+                              f"{_paired(ours, best, over)}: not resolved against the paper")
+        if worst is not None:
+            if worst not in by_label:
+                statements.append(f"the paper's worst point {worst} has no {_measure(over)} yet: {paper_point} against it is not checked")
+            else:
+                statements.append(_paper_pair(best, by_label[worst], numeric, maximize, over))
+    # Each step of the paper's ranking between measured neighbours (the best-worst pair is stated above).
+    ranked = sorted((label for label in numeric if label in by_label), key=numeric.get)
+    statements += [f"step of the paper's order: {_paper_pair(by_label[higher], by_label[lower], numeric, maximize, over)}"
+                   for lower, higher in zip(ranked, ranked[1:])
+                   if numeric[higher] > numeric[lower] and (higher, lower) != (paper_point, worst)]
     return statements
+
+
+def _paper_pair(higher: dict, lower: dict, numeric: dict[str, float], maximize: bool, over: str) -> str:
+    """Whether ``higher`` (the paper's higher number) beats ``lower`` here: holds, not resolved or reversed, with the numbers."""
+    pair = f"({_point(higher, over)} vs {_point(lower, over)}){_paired(higher, lower, over)}"
+    gap = f"{higher['point']} above {lower['point']} (paper: {numeric[higher['point']]:g} vs {numeric[lower['point']]:g})"
+    overlap = ("without intervals to compare" if _without_interval(over, higher, lower)
+               else "the paired interval holds 0" if over == "seeds" else "the intervals overlap")
+    return {
+        "holds": f"{gap}: holds, by more than the interval {pair}",
+        "not resolved": f"{gap}: not resolved, {overlap} {pair}",
+        "reversed": f"{gap}: reversed, {lower['point']} is above by more than the interval {pair}",
+    }[_compare(higher, lower, maximize, over)]
 
 
 def write_csv(rows: list[dict], path: str | Path) -> None:

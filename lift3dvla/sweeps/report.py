@@ -221,8 +221,9 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals
     (``over``: "seeds", the t interval of the mean over seeds, or "rollouts", the Wilson interval of
     the pooled rollouts): the paper's best point against ours, the paper's best against its worst
-    (where it gives numbers) and each step of the paper's ranking between measured neighbours, each over the paper's whole mapping: a paper point not measured yet is
-    named as such, never replaced by the best measured one. The paper's numbers are success rates: higher
+    (where it gives numbers) and each step of the paper's ranking between measured neighbours, each
+    over the paper's whole mapping: a paper point not measured yet is named as such, never replaced
+    by the best measured one. The paper's numbers are success rates: higher
     is better whatever our objective's direction. A point whose paper entry is text ("best") is its best point."""
     _, _, _, count = OVER[over]
     measured = [r for r in rows if r[count]]
@@ -256,11 +257,12 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
             statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
                               f"intervals to compare{_paired(ours, best, over)}: not resolved against the paper")
         else:  # not resolved; where the two have different seeds, the paired difference shown may even favour the paper's
-            statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best {_point(ours, over)}"
-                              f"{_paired(ours, best, over)}: not resolved against the paper")
+            statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best "
+                              f"{_point(ours, over)}{_paired(ours, best, over)}: not resolved against the paper")
         if worst is not None:
             if worst not in by_label:
-                statements.append(f"the paper's worst point {worst} has no {_measure(over)} yet: {paper_point} against it is not checked")
+                statements.append(f"the paper's worst point {worst} has no {_measure(over)} yet: "
+                                  f"{paper_point} against it is not checked")
             else:
                 statements.append(_paper_pair(best, by_label[worst], numeric, maximize, over))
     # Each step of the paper's ranking between measured neighbours (the best-worst pair is stated above).

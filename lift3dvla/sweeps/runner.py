@@ -15,7 +15,8 @@ with the same inputs (``stage_key``: a screening trial) and its ``encoder.pt`` i
 taken from that trial (``stage_reused_from``): a confirmation fine-tunes the encoders its screening
 pretrained (GC-MAE fits are deterministic for a seed) instead of pretraining each point again.
 A cell whose earlier trial a killed sweep cut off (failed as stale) goes on from that trial's last
-checkpoints where they are on this machine (``resumed_from``). Each trial records its ``machine`` (``this_machine``: bf16 or float32 on CPU, GPU, torch).
+checkpoints where they are on this machine (``resumed_from``). Each trial records its ``machine``
+(``this_machine``: bf16 or float32 on CPU, GPU, torch).
 """
 
 from __future__ import annotations

@@ -16,7 +16,9 @@ attention in fp32): ``bf16_bare_step_ms`` beside ``bare_step_ms`` (medians), mea
 ``bf16_speedup``, their ratio; ``plain_bf16_bare_step_ms``: Lightning's own ``bf16-mixed`` (attention in
 bf16 too, slower backward on CPU), in the same alternation; ``bf16_samples_per_s`` and
 ``bf16_fit_speedup`` for the fit loop (the two fits run one after the other). ``bf16_native``: whether
-this CPU has bf16 instructions (AMX-BF16, AVX512-BF16); without them bf16 is emulated and slower.
+this CPU has bf16 instructions (AMX-BF16, AVX512-BF16); without them bf16 is emulated and slower, and
+the bf16 runs are skipped (their fields null) unless ``--bf16 on``: emulated, they took over ten
+minutes at the defaults on a 2-core AVX2 machine, to show what ``Bf16WhereSupported`` avoids there.
 """
 
 from __future__ import annotations
@@ -147,10 +149,11 @@ class StepTimer(Callback):
             self.bare_ms.append(self._bare_s * 1000)
 
 
-def bare_step_ms(stage: str, datamodule, steps: int, warmup: int) -> tuple[dict[str, float], int]:
-    """Median step time (ms) per precision of ``CONTEXTS``, the models stepped in turn; the batch size."""
+def bare_step_ms(stage: str, datamodule, steps: int, warmup: int, precisions) -> tuple[dict[str, float], int]:
+    """Median step time (ms) per precision of ``precisions`` (keys of ``CONTEXTS``), the models stepped in
+    turn; the batch size."""
     models = {}
-    for precision in CONTEXTS:
+    for precision in precisions:
         torch.manual_seed(0)
         models[precision] = BareStep(stage, datamodule, precision)
     times = interleaved_median_ms(models, repeats=steps, warmup=warmup, alternate=True)
@@ -171,7 +174,11 @@ def main() -> None:
                              "descheduled threads stall every parallel op (2 threads took 4.5x as long as 1 here)")
     parser.add_argument("--backbone", help="GC-MAE: the encoder's timm ViT (default: the CPU preset's vit_tiny_patch16_224)")
     parser.add_argument("--depth", type=int, help="GC-MAE: the encoder's number of ViT blocks (default: the CPU preset's 6)")
+    parser.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
+                        help="measure bf16 too: auto (where this CPU has bf16 instructions; emulated bf16 is slow), on, off")
     args = parser.parse_args()
+    native = cpu_bf16_support().native
+    bf16 = args.bf16 == "on" or (args.bf16 == "auto" and native)
     ENCODER.update({key: value for key, value in (("backbone", args.backbone), ("depth", args.depth)) if value is not None})
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -183,16 +190,20 @@ def main() -> None:
             collect_store(data, tasks)
         dm = build_datamodule(args.stage, data, tasks, args.batch, args.workers)
         dm.setup("fit")
-        step_ms, size = bare_step_ms(args.stage, dm, args.steps, args.warmup)
+        step_ms, size = bare_step_ms(args.stage, dm, args.steps, args.warmup, list(CONTEXTS) if bf16 else ["fp32"])
         fit, bare = fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=False)
-        bf16_fit, bf16_bare = fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
+        bf16_fit, bf16_bare = (fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
+                               if bf16 else (None, None))
+    measured = {
+        "bf16_bare_step_ms": step_ms["bf16"], "plain_bf16_bare_step_ms": step_ms["plain_bf16"],
+        "bf16_speedup": step_ms["fp32"] / step_ms["bf16"], "bf16_samples_per_s": bf16_fit,
+        "bf16_bare_samples_per_s": bf16_bare, "bf16_ratio": bf16_fit / bf16_bare, "bf16_fit_speedup": bf16_fit / fit,
+    } if bf16 else dict.fromkeys(("bf16_bare_step_ms", "plain_bf16_bare_step_ms", "bf16_speedup", "bf16_samples_per_s",
+                                  "bf16_bare_samples_per_s", "bf16_ratio", "bf16_fit_speedup"))
     report({
         "stage": args.stage, "batch": args.batch, "steps": args.steps, "threads": torch.get_num_threads(), **ENCODER,
         "samples_per_s": fit, "bare_samples_per_s": bare, "ratio": fit / bare,
-        "bf16_native": cpu_bf16_support().native, "bare_step_ms": step_ms["fp32"], "bf16_bare_step_ms": step_ms["bf16"],
-        "plain_bf16_bare_step_ms": step_ms["plain_bf16"], "bf16_speedup": step_ms["fp32"] / step_ms["bf16"],
-        "bf16_samples_per_s": bf16_fit, "bf16_bare_samples_per_s": bf16_bare, "bf16_ratio": bf16_fit / bf16_bare,
-        "bf16_fit_speedup": bf16_fit / fit,
+        "bf16_native": native, "bare_step_ms": step_ms["fp32"], **measured,
     })
 
 

@@ -194,16 +194,15 @@ def main() -> None:
         fit, bare = fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=False)
         bf16_fit, bf16_bare = (fit_and_bare_samples_per_s(args.stage, dm, args.steps, args.warmup, tmp, bf16=True)
                                if bf16 else (None, None))
-    measured = {
-        "bf16_bare_step_ms": step_ms["bf16"], "plain_bf16_bare_step_ms": step_ms["plain_bf16"],
-        "bf16_speedup": step_ms["fp32"] / step_ms["bf16"], "bf16_samples_per_s": bf16_fit,
-        "bf16_bare_samples_per_s": bf16_bare, "bf16_ratio": bf16_fit / bf16_bare, "bf16_fit_speedup": bf16_fit / fit,
-    } if bf16 else dict.fromkeys(("bf16_bare_step_ms", "plain_bf16_bare_step_ms", "bf16_speedup", "bf16_samples_per_s",
-                                  "bf16_bare_samples_per_s", "bf16_ratio", "bf16_fit_speedup"))
+    ratio = lambda a, b: a / b if a is not None and b is not None else None  # noqa: E731  (None: bf16 not measured)
+    bf16_step, plain_bf16_step = step_ms.get("bf16"), step_ms.get("plain_bf16")
     report({
         "stage": args.stage, "batch": args.batch, "steps": args.steps, "threads": torch.get_num_threads(), **ENCODER,
         "samples_per_s": fit, "bare_samples_per_s": bare, "ratio": fit / bare,
-        "bf16_native": native, "bare_step_ms": step_ms["fp32"], **measured,
+        "bf16_native": native, "bare_step_ms": step_ms["fp32"], "bf16_bare_step_ms": bf16_step,
+        "plain_bf16_bare_step_ms": plain_bf16_step, "bf16_speedup": ratio(step_ms["fp32"], bf16_step),
+        "bf16_samples_per_s": bf16_fit, "bf16_bare_samples_per_s": bf16_bare, "bf16_ratio": ratio(bf16_fit, bf16_bare),
+        "bf16_fit_speedup": ratio(bf16_fit, fit),
     })
 
 

@@ -212,7 +212,8 @@ class Run:
         value, metrics, commands = None, {}, {}
         info = {"metrics": metrics, "config": commands}
         try:
-            donor = self._completed_elsewhere(self.storage.get_trial_user_attrs(trial._trial_id)["reuse_key"])  # set by _mark
+            key = self.storage.get_trial_user_attrs(trial._trial_id)["reuse_key"]  # set by _mark
+            donor = self._completed_elsewhere(key)
             if donor is not None:
                 study_name, done = donor
                 metrics.update(done.user_attrs.get("metrics", {}))
@@ -221,7 +222,7 @@ class Run:
                             machine=done.user_attrs.get("machine"))  # where its numbers were computed
                 log.info("%s: computed already by %s trial %d; recorded from it", prefix, study_name, done.number)
             else:
-                if (cut_off := self._cut_off(self.storage.get_trial_user_attrs(trial._trial_id)["reuse_key"])) is not None:
+                if (cut_off := self._cut_off(key)) is not None:
                     old_dir = Path(cut_off.user_attrs["log_dir"])
                     fits = [stage for stage in FIT_STAGES if (old_dir / stage).is_dir()]
                     for stage in fits:  # copies: the failed trial keeps its files

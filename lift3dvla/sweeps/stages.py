@@ -222,11 +222,10 @@ def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, t
                                    trial_id=trial_id, encoder=encoder)
         # A fit whose last.ckpt is here already (copied from the trial a killed sweep cut off) goes on from it;
         # the command recorded is the one that reproduces it from the start.
-        last = log_dir / "checkpoints" / "last.ckpt"
-        resume = ["--ckpt_path", str(last)] if last.is_file() else []
+        checkpoints = log_dir / "checkpoints"
+        resume = ["--ckpt_path", str(checkpoints / "last.ckpt")] if (checkpoints / "last.ckpt").is_file() else []
         run_stage(stage, commands[stage] + resume, trial_dir / f"{stage}.log", storage, threads)
         metrics[stage] = scalars(log_dir)
-        checkpoints = log_dir / "checkpoints"
         if stage == "pretrain":
             encoder = str(checkpoints / "encoder.pt")
             if not Path(encoder).is_file():

@@ -59,8 +59,10 @@ before_encoder() {
 probe_before() { probe before runs/gcmae-cpu/before/checkpoints/encoder.pt; }
 screening_encoder() {  # screening_encoder STUDY PARAM VALUE SEED: the encoder.pt of that screening trial, once COMPLETE;
   # on a machine without that trial's runs/ (the study travels as a committed snapshot, the runs do not) the
-  # trial's recorded pretrain command runs again into the same directory first (resumable: ckpt_path last)
-  "$PYTHON" - "$@" <<'PY'
+  # trial's recorded pretrain command runs again into the same directory first (resumable: ckpt_path last);
+  # with DRY_RUN set it only prints the path, saying on stderr whether a real run would rebuild it
+  DRY_RUN=${DRY_RUN:-} "$PYTHON" - "$@" <<'PY'
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -79,7 +81,11 @@ command = done[-1].user_attrs["config"]["pretrain"]
 flags = dict(arg[2:].split("=", 1) for arg in command if arg.startswith("--") and "=" in arg)
 log_dir = Path(*(flags[f"trainer.logger.init_args.{key}"] for key in ("save_dir", "name", "version")))
 encoder, rebuilding = log_dir / "checkpoints" / "encoder.pt", log_dir / "REBUILDING"
-if not encoder.is_file() or rebuilding.is_file():  # REBUILDING: a rebuild was cut off, its encoder.pt is partial
+missing = not encoder.is_file() or rebuilding.is_file()  # REBUILDING: a rebuild was cut off, its encoder.pt is partial
+if missing and os.environ["DRY_RUN"]:
+    print(f"{study}: trial {done[-1].number}'s {encoder} is not here: a run that is not dry pretrains it again",
+          file=sys.stderr)
+elif missing:
     print(f"{study}: trial {done[-1].number}'s {encoder} is {'partial' if encoder.is_file() else 'not on this machine'}: "
           f"running its pretrain again (log: {log_dir}.log)", file=sys.stderr)
     log_dir.mkdir(parents=True, exist_ok=True)

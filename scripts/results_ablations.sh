@@ -27,7 +27,8 @@
 #   LEVELS=screening bash scripts/results_ablations.sh    # the screenings only
 #   SEEDS=0 LEVELS=screening bash scripts/results_ablations.sh  # seed 0 of every point first: each grid's
 #                                         # shape hours sooner; SEEDS=1,2 later fills in the rest
-#   ABLATIONS="components decoder_depth" bash scripts/results_ablations.sh  # some GC-MAE grids, in this order
+#   ABLATIONS="components decoder_depth" bash scripts/results_ablations.sh  # some grids, in this order
+#   ABLATIONS=layers_stride POINTS=2x4 LEVELS=confirmation bash scripts/results_ablations.sh  # step 3 alone
 #   ABLATIONS=decoder_depth POINTS=16 SEEDS=0 LEVELS=screening bash scripts/results_ablations.sh  # one cell
 #   DRY_RUN=1 bash scripts/results_ablations.sh           # check every study and print its trials
 #   WORKERS=2 bash scripts/results_ablations.sh           # two trials at once, one core each: 1.36x the
@@ -42,10 +43,16 @@ OUT=${RESULTS_OUT:-docs/results/ablations}
 FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
 GCMAE_ABLATIONS="mask_ratio decoder_depth components"  # the two-level GC-MAE grids, in their default order
-ABLATIONS=${ABLATIONS:-$GCMAE_ABLATIONS}
+ALL_ABLATIONS="$GCMAE_ABLATIONS layers_stride"  # layers_stride: one level, rollouts; it runs with LEVELS' confirmation
+ABLATIONS=${ABLATIONS:-$ALL_ABLATIONS}
 for ablation in $ABLATIONS; do  # before any work
-  [[ " $GCMAE_ABLATIONS " == *" $ablation "* ]] || { echo "ABLATIONS: '$ablation' is not one of $GCMAE_ABLATIONS" >&2; exit 2; }
+  [[ " $ALL_ABLATIONS " == *" $ablation "* ]] || { echo "ABLATIONS: '$ablation' is not one of $ALL_ABLATIONS" >&2; exit 2; }
 done
+has() { [[ " $2 " == *" $1 "* ]]; }  # has WORD LIST
+CONFIRM_GCMAE=""  # the GC-MAE grids whose confirmation runs: they fine-tune on the RGB stores
+if [[ ,$LEVELS, == *,confirmation,* ]]; then
+  for ablation in $ABLATIONS; do has "$ablation" "$GCMAE_ABLATIONS" && CONFIRM_GCMAE+=" $ablation"; done
+fi
 SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps --workers "${WORKERS:-1}" ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
        ${POINTS:+--points "$POINTS"})
 REPORT=("$PYTHON" -m lift3dvla.cli sweep-report --storage sqlite:///runs/sweeps/optuna.db)
@@ -92,12 +99,13 @@ if [ -z "${DATA_DIR:-}" ]; then  # the default stores: collected here (resumable
   [ -n "${DRY_RUN:-}" ] || "$PYTHON" -m lift3dvla.cli collect --tasks paper13 --episodes 20 --out "$DATA" --seed 0 \
     --no-rgb --workers 2 --no-progress
 fi
-if [[ ,$LEVELS, == *,confirmation,* ]]; then
+if [ -n "$CONFIRM_GCMAE" ]; then
   log "collect 20 $TASK demonstrations with RGB into $RGB_DATA (done: nothing to do)"
   [ -n "${DRY_RUN:-}" ] || "$PYTHON" -m lift3dvla.cli collect --tasks "$TASK" --episodes 20 --out "$RGB_DATA" --seed 0 --no-progress
 fi
 for level in ${LEVELS//,/ }; do
   for ablation in $ABLATIONS; do
+    has "$ablation" "$GCMAE_ABLATIONS" || continue
     log "$ablation: $level"
     if [ "$level" = screening ]; then
       "${SWEEP[@]}" "sweeps/$ablation.yaml" --level screening --set pretrain.data.init_args.data_dir="$DATA" "${QUIET[@]}"
@@ -109,9 +117,12 @@ for level in ${LEVELS//,/ }; do
   done
 done
 
-if [[ ,$LEVELS, == *,confirmation,* ]]; then
+if [[ ,$LEVELS, == *,confirmation,* ]] && has layers_stride "$ABLATIONS"; then
   log "layers_stride"
   ENCODER=${ENCODER:-$(screening_encoder mask_ratio-cpu-screen mask_ratio 0.6 0)}
+  if [ -n "${DRY_RUN:-}" ] && [ ! -f "$ENCODER" ]; then
+    log "layers_stride: not checked by this dry run, its ENCODER is not built yet"; exit 0
+  fi
   [ -f "$ENCODER" ] || { echo "ENCODER: the stage-1 encoder $ENCODER is missing" >&2; exit 2; }
   "${SWEEP[@]}" sweeps/layers_stride.yaml --set finetune.model.init_args.encoder_path="$ENCODER" \
     --set finetune.data.init_args.data_dir="$DATA" --set finetune.data.init_args.tasks="$VLA_TASKS" \

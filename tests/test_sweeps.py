@@ -1217,13 +1217,17 @@ def test_a_screening_encoder_missing_here_is_pretrained_again_from_its_trials_co
     pretrain = Path(trial.user_attrs["log_dir"]) / "pretrain"
     shutil.rmtree(trial.user_attrs["log_dir"])  # as on a machine that has the snapshot only
 
-    def screening_encoder() -> subprocess.CompletedProcess:
+    def screening_encoder(dry_run: str = "") -> subprocess.CompletedProcess:
         command = f"source {ROOT / 'scripts/representation_rows.sh'}; screening_encoder rebuild-cpu-screen mask_ratio 0.5 0"
-        return subprocess.run(["bash", "-c", command], cwd=tmp_path, env={**os.environ, "PYTHON": sys.executable},
-                              capture_output=True, text=True, timeout=600)
+        return subprocess.run(["bash", "-c", command], cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                              env={**os.environ, "PYTHON": sys.executable, "DRY_RUN": dry_run})
+
+    encoder = (pretrain / "checkpoints/encoder.pt").resolve()
+    dry = screening_encoder(dry_run="1")  # names the encoder and says it would be rebuilt; runs nothing
+    assert dry.returncode == 0 and dry.stdout.strip() == str(encoder) and "pretrains it again" in dry.stderr, dry.stderr
+    assert not pretrain.exists()
 
     rebuilt = screening_encoder()
-    encoder = (pretrain / "checkpoints/encoder.pt").resolve()
     assert rebuilt.returncode == 0 and rebuilt.stdout.strip() == str(encoder) and encoder.is_file(), rebuilt.stderr
     recorded = trial.user_attrs["metrics"]["pretrain"]["probe/mean/hand"]
     assert "probe/mean/hand" in rebuilt.stderr and f"(the trial's: {recorded})" in rebuilt.stderr

@@ -45,12 +45,15 @@ LEVELS=${LEVELS:-screening,confirmation}
 GCMAE_ABLATIONS="mask_ratio decoder_depth components"  # the two-level GC-MAE grids, in their default order
 ALL_ABLATIONS="$GCMAE_ABLATIONS layers_stride"  # layers_stride: one level, rollouts; it runs with LEVELS' confirmation
 ABLATIONS=${ABLATIONS:-$ALL_ABLATIONS}
-for ablation in $ABLATIONS; do  # before any work
-  [[ " $ALL_ABLATIONS " == *" $ablation "* ]] || { echo "ABLATIONS: '$ablation' is not one of $ALL_ABLATIONS" >&2; exit 2; }
-done
 has() { [[ " $2 " == *" $1 "* ]]; }  # has WORD LIST
+for ablation in $ABLATIONS; do  # before any work
+  has "$ablation" "$ALL_ABLATIONS" || { echo "ABLATIONS: '$ablation' is not one of $ALL_ABLATIONS" >&2; exit 2; }
+done
+for level in ${LEVELS//,/ }; do
+  has "$level" "screening confirmation" || { echo "LEVELS: '$level' is not one of screening, confirmation" >&2; exit 2; }
+done
 CONFIRM_GCMAE=""  # the GC-MAE grids whose confirmation runs: they fine-tune on the RGB stores
-if [[ ,$LEVELS, == *,confirmation,* ]]; then
+if has confirmation "${LEVELS//,/ }"; then
   for ablation in $ABLATIONS; do has "$ablation" "$GCMAE_ABLATIONS" && CONFIRM_GCMAE+=" $ablation"; done
 fi
 SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps --workers "${WORKERS:-1}" ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
@@ -117,7 +120,7 @@ for level in ${LEVELS//,/ }; do
   done
 done
 
-if [[ ,$LEVELS, == *,confirmation,* ]] && has layers_stride "$ABLATIONS"; then
+if has confirmation "${LEVELS//,/ }" && has layers_stride "$ABLATIONS"; then
   log "layers_stride"
   ENCODER=${ENCODER:-$(screening_encoder mask_ratio-cpu-screen mask_ratio 0.6 0)}
   if [ -n "${DRY_RUN:-}" ] && [ ! -f "$ENCODER" ]; then

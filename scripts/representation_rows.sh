@@ -82,12 +82,11 @@ flags = dict(arg[2:].split("=", 1) for arg in command if arg.startswith("--") an
 log_dir = Path(*(flags[f"trainer.logger.init_args.{key}"] for key in ("save_dir", "name", "version")))
 encoder, rebuilding = log_dir / "checkpoints" / "encoder.pt", log_dir / "REBUILDING"
 missing = not encoder.is_file() or rebuilding.is_file()  # REBUILDING: a rebuild was cut off, its encoder.pt is partial
-if missing and os.environ["DRY_RUN"]:
-    print(f"{study}: trial {done[-1].number}'s {encoder} is not here: a run that is not dry pretrains it again",
-          file=sys.stderr)
-elif missing:
+if missing:
     print(f"{study}: trial {done[-1].number}'s {encoder} is {'partial' if encoder.is_file() else 'not on this machine'}: "
-          f"running its pretrain again (log: {log_dir}.log)", file=sys.stderr)
+          + ("a run that is not dry pretrains it again" if os.environ["DRY_RUN"]
+             else f"running its pretrain again (log: {log_dir}.log)"), file=sys.stderr)
+if missing and not os.environ["DRY_RUN"]:
     log_dir.mkdir(parents=True, exist_ok=True)
     rebuilding.touch()
     with open(f"{log_dir}.log", "a") as out:

@@ -42,6 +42,7 @@ VLA_TASKS=${VLA_TASKS:-button-press,drawer-open,reach,hand-insert}
 OUT=${RESULTS_OUT:-docs/results/ablations}
 FIGURES=${FIGURES_OUT:-docs/results/figures}
 LEVELS=${LEVELS:-screening,confirmation}
+LEVEL_LIST=${LEVELS//,/ }
 GCMAE_ABLATIONS="mask_ratio decoder_depth components"  # the two-level GC-MAE grids, in their default order
 ALL_ABLATIONS="$GCMAE_ABLATIONS layers_stride"  # layers_stride: one level, rollouts; it runs with LEVELS' confirmation
 ABLATIONS=${ABLATIONS:-$ALL_ABLATIONS}
@@ -49,11 +50,11 @@ has() { [[ " $2 " == *" $1 "* ]]; }  # has WORD LIST
 for ablation in $ABLATIONS; do  # before any work
   has "$ablation" "$ALL_ABLATIONS" || { echo "ABLATIONS: '$ablation' is not one of $ALL_ABLATIONS" >&2; exit 2; }
 done
-for level in ${LEVELS//,/ }; do
+for level in $LEVEL_LIST; do
   has "$level" "screening confirmation" || { echo "LEVELS: '$level' is not one of screening, confirmation" >&2; exit 2; }
 done
 CONFIRM_GCMAE=""  # the GC-MAE grids whose confirmation runs: they fine-tune on the RGB stores
-if has confirmation "${LEVELS//,/ }"; then
+if has confirmation "$LEVEL_LIST"; then
   for ablation in $ABLATIONS; do has "$ablation" "$GCMAE_ABLATIONS" && CONFIRM_GCMAE+=" $ablation"; done
 fi
 SWEEP=("$PYTHON" -m lift3dvla.cli sweep --runs-dir runs/sweeps --workers "${WORKERS:-1}" ${DRY_RUN:+--dry-run} ${SEEDS:+--seeds "$SEEDS"}
@@ -106,7 +107,7 @@ if [ -n "$CONFIRM_GCMAE" ]; then
   log "collect 20 $TASK demonstrations with RGB into $RGB_DATA (done: nothing to do)"
   [ -n "${DRY_RUN:-}" ] || "$PYTHON" -m lift3dvla.cli collect --tasks "$TASK" --episodes 20 --out "$RGB_DATA" --seed 0 --no-progress
 fi
-for level in ${LEVELS//,/ }; do
+for level in $LEVEL_LIST; do
   for ablation in $ABLATIONS; do
     has "$ablation" "$GCMAE_ABLATIONS" || continue
     log "$ablation: $level"
@@ -120,7 +121,7 @@ for level in ${LEVELS//,/ }; do
   done
 done
 
-if has confirmation "${LEVELS//,/ }" && has layers_stride "$ABLATIONS"; then
+if has confirmation "$LEVEL_LIST" && has layers_stride "$ABLATIONS"; then
   log "layers_stride"
   ENCODER=${ENCODER:-$(screening_encoder mask_ratio-cpu-screen mask_ratio 0.6 0)}
   if [ -n "${DRY_RUN:-}" ] && [ ! -f "$ENCODER" ]; then

@@ -1289,6 +1289,36 @@ def test_ordering_over_pooled_rollouts_uses_the_wilson_intervals():
     assert ordering_statements(summarize(_measured_study({"a": [0.5]}, {})), over="rollouts") == ["no point has recorded rollouts"]
 
 
+def test_a_paired_rollout_difference_is_never_narrower_than_the_rollouts_sampling_noise():
+    # Whole successes: 2x1 is 2 of 40 below 4x1 in both seeds, so the per-seed differences' sample
+    # variance is 0 and the t interval alone is [-0.05, -0.05]: "reversed" from two rollouts a seed.
+    from scipy.stats import norm, ttest_rel
+
+    from lift3dvla.sweeps.report import ordering_statements, paired_difference, summarize
+
+    paper, z = {"4x1": 84.0, "2x1": 84.3}, norm.ppf(0.975)
+    rows = {r["point"]: r for r in summarize(_rollout_study({"2x1": [(7, 40), (7, 40)], "4x1": [(9, 40), (9, 40)]}, paper))}
+    difference = paired_difference(rows["2x1"], rows["4x1"])
+    rate_a, rate_b = 8 / 42, 10 / 42  # Agresti-Caffo: one success and one failure added to each seed's rollouts
+    half = z * (2 * (rate_a * (1 - rate_a) / 42 + rate_b * (1 - rate_b) / 42)) ** 0.5 / 2
+    assert difference["mean"] == pytest.approx(-0.05)
+    assert (difference["low"], difference["high"]) == pytest.approx((-0.05 - half, -0.05 + half))
+    text = "\n".join(ordering_statements(list(rows.values())))
+    assert "2x1 above 4x1 (paper: 84.3 vs 84): not resolved, the paired interval holds 0" in text, text
+    own = z * (2 * rate_b * (1 - rate_b) / 42) ** 0.5 / 2  # 4x1's own interval over its two tied seeds
+    assert (rows["4x1"]["ci_low"], rows["4x1"]["ci_high"]) == pytest.approx((0.225 - own, 0.225 + own))
+    # A difference far beyond the rollouts' noise stays resolved, and where the seeds disagree more than
+    # the rollouts' noise the t interval (scipy's paired t test) is the wider one and is kept.
+    far = summarize(_rollout_study({"2x1": [(5, 40), (6, 40)], "4x1": [(35, 40), (36, 40)]}, paper))
+    assert "2x1 above 4x1 (paper: 84.3 vs 84): reversed" in "\n".join(ordering_statements(far))
+    a, b = [(2, 40), (30, 40), (12, 40)], [(1, 40), (20, 40), (11, 40)]
+    spread = {r["point"]: r for r in summarize(_rollout_study({"a": a, "b": b}, {}))}
+    reference = ttest_rel([x / 40 for x, _ in a], [x / 40 for x, _ in b]).confidence_interval()
+    got = paired_difference(spread["a"], spread["b"])
+    assert (got["low"], got["high"]) == pytest.approx((reference.low, reference.high))
+    assert summarize(_measured_study({"a": [0.5, 0.6]}, {}))[0]["seed_rollouts"] == ""  # a probe has no rollouts
+
+
 def test_eval_metrics_count_every_tasks_rollouts(tmp_path):
     from lift3dvla.sweeps.stages import eval_metrics
 

@@ -23,33 +23,55 @@ from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, pa
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
            "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen",
-           "n_start", "start", "gain", "gain_low", "gain_high", "seed_values")
+           "n_start", "start", "gain", "gain_low", "gain_high", "seed_values", "seed_rollouts")
 # The intervals a statement can compare points by: (value, low, high, count) columns of a row.
 OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 
 
-def seed_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+def seed_interval(values: list[float], level: float = 0.95, counts: list[tuple[int, int]] | None = None) -> tuple[float, float] | None:
     """Student's t interval of the mean over seeds (None below two seeds): with three seeds its
-    half-width is 2.48 standard deviations, so few seeds rank few points."""
+    half-width is 2.48 standard deviations, so few seeds rank few points. Where the values are
+    success rates, ``counts`` holds the (successes, episodes) of every rate in them (one a value, two
+    a paired difference): the interval is then never narrower than their sampling noise
+    (``rollout_half_width``)."""
     if len(values) < 2:
         return None
-    from scipy.stats import t
+    from scipy.stats import norm, t
 
     mean, half = statistics.fmean(values), t.ppf(0.5 + level / 2, len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
+    if counts:
+        half = max(half, rollout_half_width(counts, len(values), norm.ppf(0.5 + level / 2)))
     return mean - half, mean + half
+
+
+def rollout_half_width(counts: list[tuple[int, int]], seeds: int, z: float = 1.96) -> float:
+    """The rollouts' own sampling noise in a mean over ``seeds`` seeds of success rates (or of their
+    paired differences): z times its standard error, each rate's variance by Agresti-Caffo (one
+    success and one failure added: not 0 at no or all successes). Rollouts count in whole successes,
+    so seeds often tie (4x1 at 9 of 40 in seeds 0 and 1) and the values' sample variance is 0, which
+    no t interval can widen: [0.225, 0.225], or "reversed" from 2 rollouts a seed."""
+    def variance(successes: int, episodes: int) -> float:
+        rate = (successes + 1) / (episodes + 2)
+        return rate * (1 - rate) / (episodes + 2)
+
+    return z * math.sqrt(sum(variance(*count) for count in counts)) / seeds
 
 
 def paired_difference(a: dict, b: dict) -> dict | None:
     """Row ``a``'s objective minus row ``b``'s over the seeds both completed (their ``seed_values``):
-    ``n``, ``seeds``, ``mean`` and the t interval (``low``, ``high``; None below two common seeds). A
-    seed fixes the starting weights and the data order, which every point shares: pairing cancels
-    them, so a difference shows with fewer seeds than the points' own intervals need."""
+    ``n``, ``seeds``, ``mean`` and the t interval (``low``, ``high``; None below two common seeds),
+    where both rows hold each seed's rollouts (``seed_rollouts``) never narrower than their sampling
+    noise. A seed fixes the starting weights and the data order, which every point shares: pairing
+    cancels them, so a difference shows with fewer seeds than the points' own intervals need."""
     values_a, values_b = json.loads(a["seed_values"] or "{}"), json.loads(b["seed_values"] or "{}")
     seeds = sorted(set(values_a) & set(values_b), key=int)
     if not seeds:
         return None
     differences = [values_a[seed] - values_b[seed] for seed in seeds]
-    interval = seed_interval(differences)
+    rollouts_a, rollouts_b = (json.loads(row.get("seed_rollouts") or "{}") for row in (a, b))
+    counts = ([tuple(rollouts[seed]) for seed in seeds for rollouts in (rollouts_a, rollouts_b)]
+              if all(seed in rollouts_a and seed in rollouts_b for seed in seeds) else None)
+    interval = seed_interval(differences, counts=counts)
     return {"n": len(seeds), "seeds": seeds, "mean": statistics.fmean(differences),
             "low": interval[0] if interval else None, "high": interval[1] if interval else None}
 
@@ -150,7 +172,9 @@ def summarize(study: optuna.Study) -> list[dict]:
         point_trials = trials.get(label, [])  # none yet for a paper point not measured
         complete = [t for t in point_trials if t.state == TrialState.COMPLETE]
         values = [t.value for t in complete]
-        interval = seed_interval(values)
+        rollouts = {str(t.user_attrs["seed"]): [t.user_attrs["successes"], t.user_attrs["episodes"]]
+                    for t in complete if "seed" in t.user_attrs and t.user_attrs.get("episodes")}
+        interval = seed_interval(values, counts=[tuple(c) for c in rollouts.values()] if len(rollouts) == len(values) else None)
         rows.append({
             "sweep": study.study_name, "point": label, "params": json.dumps(params.get(label, grid_points.get(label, {})), sort_keys=True),
             "n_seeds": len(values), "mean": statistics.fmean(values) if values else "",
@@ -161,6 +185,7 @@ def summarize(study: optuna.Study) -> list[dict]:
             **rollout_interval(point_trials), "level": definition.get("level", ""), "chosen": ", ".join(chosen.get(label, [])),
             **start_gain(point_trials, definition.get("metric", "")),
             "seed_values": json.dumps({str(t.user_attrs["seed"]): t.value for t in complete if "seed" in t.user_attrs}) if complete else "",
+            "seed_rollouts": json.dumps(rollouts) if rollouts else "",
         })
     return rows
 

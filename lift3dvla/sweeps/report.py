@@ -44,7 +44,7 @@ def seed_interval(values: list[float], level: float = 0.95, counts: list[tuple[i
     return mean - half, mean + half
 
 
-def rollout_half_width(counts: list[tuple[int, int]], seeds: int, z: float = 1.96) -> float:
+def rollout_half_width(counts: list[tuple[int, int]], seeds: int, z: float) -> float:
     """The rollouts' own sampling noise in a mean over ``seeds`` seeds of success rates (or of their
     paired differences): z times its standard error, each rate's variance by Agresti-Caffo (one
     success and one failure added: not 0 at no or all successes). Rollouts count in whole successes,

@@ -1003,8 +1003,9 @@ def test_sweep_report_prints_the_intervals_and_the_statements(tmp_path, capsys):
     assert report_main(["layers", "--storage", url, "--markdown", str(out_md)]) == 0
     markdown = out_md.read_text().splitlines()
     table = [line for line in markdown if line.startswith("|")]
-    assert table[0].startswith("| point | n_seeds | mean | std | ci_low | ci_high | paper") and set(table[1]) == set("|-"), markdown
-    assert len(table) == 4 and table[2].startswith("| 1x1 | 3 | 0.510 | 0.010 |") and all(r.count("|") == table[0].count("|") for r in table)
+    assert table[0].startswith("| point | n_seeds | per_seed | mean | std | ci_low | ci_high | paper") and set(table[1]) == set("|-"), markdown
+    # each seed's value beside the summary: what a reader pairs by seed
+    assert len(table) == 4 and table[2].startswith("| 1x1 | 3 | s0 0.500, s1 0.520, s2 0.510 | 0.510 | 0.010 |") and all(r.count("|") == table[0].count("|") for r in table)
     assert any(line.startswith("- 4x4 above 1x1 (paper: 87.7 vs 82.5): holds") for line in markdown), markdown
 
 
@@ -1275,7 +1276,7 @@ def test_rollouts_pool_over_seeds_into_a_wilson_interval():
 
 def test_ordering_over_pooled_rollouts_uses_the_wilson_intervals():
     # Seeds that disagree (t interval over three seeds: wide) but 23/30 against 6/30 rollouts pooled.
-    from lift3dvla.sweeps.report import ordering_statements, summarize
+    from lift3dvla.sweeps.report import format_table, ordering_statements, summarize
 
     rows = summarize(_rollout_study({"1x1": [(0, 10), (6, 10), (0, 10)], "4x4": [(10, 10), (3, 10), (10, 10)]},
                                     {"1x1": 82.5, "4x4": 87.7}))
@@ -1287,6 +1288,8 @@ def test_ordering_over_pooled_rollouts_uses_the_wilson_intervals():
     text = "\n".join(ordering_statements(reversed_, over="rollouts"))
     assert "our best point: 1x1" in text and "does not hold" in text and "reversed" in text, text
     assert ordering_statements(summarize(_measured_study({"a": [0.5]}, {})), over="rollouts") == ["no point has recorded rollouts"]
+    table = format_table(rows, markdown=True)  # a seed's successes of its rollouts, not its rate
+    assert "| 1x1 | 3 | s0 0/10, s1 6/10, s2 0/10 |" in table and "| 4x4 | 3 | s0 10/10, s1 3/10, s2 10/10 |" in table, table
 
 
 def test_a_paired_rollout_difference_is_never_narrower_than_the_rollouts_sampling_noise():

@@ -325,7 +325,14 @@ def format_table(rows: list[dict], markdown: bool = False) -> str:
     def cell(column: str, v) -> str:
         return f"{v:.3f}" if isinstance(v, float) and column not in ("paper",) else str(v)
 
-    shown = ("point", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed")
+    def per_seed(row: dict) -> str:  # each seed's own value beside the summary, the numbers a pairing reads
+        rollouts = json.loads(row.get("seed_rollouts") or "{}")
+        values = rollouts or json.loads(row.get("seed_values") or "{}")
+        return ", ".join(f"s{seed} {'%d/%d' % tuple(v) if rollouts else format(v, '.3f')}"
+                         for seed, v in sorted(values.items(), key=lambda item: int(item[0])))
+
+    rows = [r | {"per_seed": per_seed(r)} for r in rows]
+    shown = ("point", "n_seeds", "per_seed", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed")
     if any(r["episodes"] for r in rows):
         shown += ("successes", "episodes", "rate", "wilson_low", "wilson_high")
     if any(r["chosen"] for r in rows):

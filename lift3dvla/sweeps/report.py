@@ -57,18 +57,23 @@ def rollout_half_width(counts: list[tuple[int, int]], seeds: int, z: float) -> f
     return z * math.sqrt(sum(variance(*count) for count in counts)) / seeds
 
 
+def per_seed(row: dict, column: str) -> dict:
+    """A row's ``seed_values`` or ``seed_rollouts`` as {seed: value} ({} where it has none)."""
+    return json.loads(row.get(column) or "{}")
+
+
 def paired_difference(a: dict, b: dict) -> dict | None:
     """Row ``a``'s objective minus row ``b``'s over the seeds both completed (their ``seed_values``):
     ``n``, ``seeds``, ``mean`` and the t interval (``low``, ``high``; None below two common seeds),
     where both rows hold each seed's rollouts (``seed_rollouts``) never narrower than their sampling
     noise. A seed fixes the starting weights and the data order, which every point shares: pairing
     cancels them, so a difference shows with fewer seeds than the points' own intervals need."""
-    values_a, values_b = json.loads(a["seed_values"] or "{}"), json.loads(b["seed_values"] or "{}")
+    values_a, values_b = per_seed(a, "seed_values"), per_seed(b, "seed_values")
     seeds = sorted(set(values_a) & set(values_b), key=int)
     if not seeds:
         return None
     differences = [values_a[seed] - values_b[seed] for seed in seeds]
-    rollouts_a, rollouts_b = (json.loads(row.get("seed_rollouts") or "{}") for row in (a, b))
+    rollouts_a, rollouts_b = per_seed(a, "seed_rollouts"), per_seed(b, "seed_rollouts")
     counts = ([tuple(rollouts[seed]) for seed in seeds for rollouts in (rollouts_a, rollouts_b)]
               if all(seed in rollouts_a and seed in rollouts_b for seed in seeds) else None)
     interval = seed_interval(differences, counts=counts)
@@ -325,13 +330,13 @@ def format_table(rows: list[dict], markdown: bool = False) -> str:
     def cell(column: str, v) -> str:
         return f"{v:.3f}" if isinstance(v, float) and column not in ("paper",) else str(v)
 
-    def per_seed(row: dict) -> str:  # each seed's own value beside the summary, the numbers a pairing reads
-        rollouts = json.loads(row.get("seed_rollouts") or "{}")
-        values = rollouts or json.loads(row.get("seed_values") or "{}")
+    def seed_cell(row: dict) -> str:  # each seed's own value beside the summary, the numbers a pairing reads
+        rollouts = per_seed(row, "seed_rollouts")
+        values = rollouts or per_seed(row, "seed_values")
         return ", ".join(f"s{seed} {'%d/%d' % tuple(v) if rollouts else format(v, '.3f')}"
                          for seed, v in sorted(values.items(), key=lambda item: int(item[0])))
 
-    rows = [r | {"per_seed": per_seed(r)} for r in rows]
+    rows = [r | {"per_seed": seed_cell(r)} for r in rows]
     shown = ("point", "n_seeds", "per_seed", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed")
     if any(r["episodes"] for r in rows):
         shown += ("successes", "episodes", "rate", "wilson_low", "wilson_high")

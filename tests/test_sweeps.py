@@ -820,6 +820,8 @@ def test_the_report_gives_each_points_gain_over_its_start_paired_by_seed():
     assert "our best point against the start (the objective at step 0, before training): +0.047 [" in text, text
     assert "by more than the interval: 0.2\n" in text + "\n", text
     assert "gain_low" in format_table(list(rows.values()))
+    # each seed's value beside its own gain over that seed's start
+    assert "| 0.2 | 3 | s0 0.850 (+0.050), s1 0.820 (+0.040), s2 0.800 (+0.050) |" in format_table(list(rows.values()), markdown=True)
     assert rows["0.2"]["n_start"] == 3
     without = summarize(_measured_study({"0.2": [0.85]}, {}))
     assert without[0]["start"] == "" and without[0]["n_start"] == 0 and "gain" not in format_table(without)

@@ -23,7 +23,7 @@ from lift3dvla.sweeps.spec import Param, SweepError, grid_params, paper_best, pa
 
 COLUMNS = ("sweep", "point", "params", "n_seeds", "mean", "std", "ci_low", "ci_high", "paper", "pruned", "failed", "metric",
            "successes", "episodes", "rate", "wilson_low", "wilson_high", "level", "chosen",
-           "n_start", "start", "gain", "gain_low", "gain_high", "seed_values", "seed_rollouts")
+           "n_start", "start", "gain", "gain_low", "gain_high", "seed_values", "seed_rollouts", "seed_gains")
 # The intervals a statement can compare points by: (value, low, high, count) columns of a row.
 OVER = {"seeds": ("mean", "ci_low", "ci_high", "n_seeds"), "rollouts": ("rate", "wilson_low", "wilson_high", "episodes")}
 
@@ -58,7 +58,7 @@ def rollout_half_width(counts: list[tuple[int, int]], seeds: int, z: float) -> f
 
 
 def per_seed(row: dict, column: str) -> dict:
-    """A row's ``seed_values`` or ``seed_rollouts`` as {seed: value} ({} where it has none)."""
+    """A row's ``seed_values``, ``seed_rollouts`` or ``seed_gains`` as {seed: value} ({} where it has none)."""
     return json.loads(row.get(column) or "{}")
 
 
@@ -106,7 +106,8 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
     """The objective at step 0 (``<metric>@step0`` in a stage's recorded metrics), mean over the complete
     trials that logged it, and their gain over it: mean and t interval of (value - start), per seed, so
     the seeds' different starting weights cancel; ``n_start`` counts them (trials run before their
-    fits logged a start have none). Empty cells where no trial logged a start."""
+    fits logged a start have none), and each seed's own gain (``seed_gains``, JSON like ``seed_values``).
+    Empty cells where no trial logged a start."""
     from lift3dvla.sweeps.stages import AT_START
 
     pairs = []
@@ -115,13 +116,14 @@ def start_gain(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict:
             continue
         stages = [m for m in t.user_attrs.get("metrics", {}).values() if metric in m]
         if stages and metric + AT_START in stages[-1]:
-            pairs.append((stages[-1][metric + AT_START], t.value))
+            pairs.append((t.user_attrs.get("seed"), stages[-1][metric + AT_START], t.value))
     if not pairs:
-        return {"n_start": 0, "start": "", "gain": "", "gain_low": "", "gain_high": ""}
-    gains = [value - start for start, value in pairs]
+        return {"n_start": 0, "start": "", "gain": "", "gain_low": "", "gain_high": "", "seed_gains": ""}
+    gains = [value - start for _, start, value in pairs]
     interval = seed_interval(gains)
-    return {"n_start": len(pairs), "start": statistics.fmean(s for s, _ in pairs), "gain": statistics.fmean(gains),
-            "gain_low": interval[0] if interval else "", "gain_high": interval[1] if interval else ""}
+    return {"n_start": len(pairs), "start": statistics.fmean(s for _, s, _ in pairs), "gain": statistics.fmean(gains),
+            "gain_low": interval[0] if interval else "", "gain_high": interval[1] if interval else "",
+            "seed_gains": json.dumps({str(seed): gain for (seed, _, _), gain in zip(pairs, gains) if seed is not None})}
 
 
 def machines_statement(study: optuna.Study) -> str | None:
@@ -330,10 +332,11 @@ def format_table(rows: list[dict], markdown: bool = False) -> str:
     def cell(column: str, v) -> str:
         return f"{v:.3f}" if isinstance(v, float) and column not in ("paper",) else str(v)
 
-    def seed_cell(row: dict) -> str:  # each seed's own value beside the summary, the numbers a pairing reads
-        rollouts = per_seed(row, "seed_rollouts")
+    def seed_cell(row: dict) -> str:  # each seed's own value (and gain over its start), the numbers a pairing reads
+        rollouts, gains = per_seed(row, "seed_rollouts"), per_seed(row, "seed_gains")
         values = rollouts or per_seed(row, "seed_values")
         return ", ".join(f"s{seed} {'%d/%d' % tuple(v) if rollouts else format(v, '.3f')}"
+                         + (f" ({gains[seed]:+.3f})" if seed in gains else "")
                          for seed, v in sorted(values.items(), key=lambda item: int(item[0])))
 
     rows = [r | {"per_seed": seed_cell(r)} for r in rows]

@@ -967,6 +967,26 @@ def test_ordering_follows_the_objectives_direction_and_a_named_best_point():
     assert ordering_statements([]) == ["no point has a completed trial yet"]
 
 
+def test_a_paper_that_names_only_its_best_is_checked_against_every_other_point():
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    # 0.6 minus each: 0.9 (+0.02, +0.03, +0.02) holds; 0.2 (+0.05, -0.06, +0.01) not resolved;
+    # 0.4 (-0.03, -0.04, -0.03) reversed; 0.3 has one common seed and no interval.
+    ours = {"0.2": [0.75, 0.86, 0.79], "0.3": [0.70, None, None], "0.4": [0.83, 0.84, 0.83],
+            "0.6": [0.80, 0.80, 0.80], "0.9": [0.78, 0.77, 0.78]}
+    text = "\n".join(ordering_statements(summarize(_measured_study(ours, {"0.6": "best"}))))
+    line = next(s for s in text.splitlines() if "against each other measured point" in s)
+    holds, unresolved, reversed_ = line.split("; ")[1:]
+    assert holds.startswith("the paper ranks no other): holds") and "0.9 (+0.023 [" in holds and "0.2" not in holds, line
+    assert unresolved.startswith("not resolved against 0.2 (+0.000 [") and "0.3 (+0.100 over seeds 0)" in unresolved, line
+    assert reversed_.startswith("reversed") and "0.4 (-0.033 [" in reversed_, line
+    pooled = summarize(_rollout_study({"0.6": [(20, 50), (21, 50)], "0.9": [(5, 50), (6, 50)]}, {"0.6": "best"}))
+    text = "\n".join(ordering_statements(pooled, over="rollouts"))  # 41/100 against 11/100
+    assert "(its pooled rate; the paper ranks no other): holds (better by more than the interval) against 0.9 (0.110 [" in text, text
+    alone = "\n".join(ordering_statements(summarize(_measured_study({"0.6": [0.8, 0.81]}, {"0.6": "best"}))))
+    assert "each other measured point" not in alone, alone  # nothing else measured: no statement
+
+
 def test_the_report_names_the_trials_trained_in_float32_and_counts_those_without_a_machine(tmp_path, capsys):
     url = f"sqlite:///{tmp_path / 'optuna.db'}"
     study = optuna.create_study(study_name="mixed", storage=url, direction="maximize")

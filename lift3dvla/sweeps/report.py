@@ -253,10 +253,11 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     """Plain statements of whether the paper's ordering holds on these rows, from their 95% intervals
     (``over``: "seeds", the t interval of the mean over seeds, or "rollouts", the Wilson interval of
     the pooled rollouts): the paper's best point against ours, the paper's best against its worst
-    (where it gives numbers) and each step of the paper's ranking between measured neighbours, each
-    over the paper's whole mapping: a paper point not measured yet is named as such, never replaced
-    by the best measured one. The paper's numbers are success rates: higher
-    is better whatever our objective's direction. A point whose paper entry is text ("best") is its best point."""
+    (where it gives numbers; where it names only its best, against each other point) and each step of
+    the paper's ranking between measured neighbours, each over the paper's whole mapping: a paper point
+    not measured yet is named as such, never replaced by the best measured one. The paper's numbers are
+    success rates: higher is better whatever our objective's direction. A point whose paper entry is
+    text ("best") is its best point."""
     _, _, _, count = OVER[over]
     measured = [r for r in rows if r[count]]
     if not measured:
@@ -291,7 +292,10 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
         else:  # not resolved; where the two have different seeds, the paired difference shown may even favour the paper's
             statements.append(f"the paper's best point {_point(best, over)} is within the interval of our best "
                               f"{_point(ours, over)}{_paired(ours, best, over)}: not resolved against the paper")
-        if worst is not None:
+        others = [r for r in measured if r is not best]
+        if worst is None and others:  # the paper ranks only its best: that it beats each other point is its whole ordering
+            statements.append(_best_against_the_rest(best, others, maximize, over))
+        elif worst is not None:
             if worst not in by_label:
                 statements.append(f"the paper's worst point {worst} has no {_measure(over)} yet: "
                                   f"{paper_point} against it is not checked")
@@ -303,6 +307,28 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
                    for lower, higher in zip(ranked, ranked[1:])
                    if numeric[higher] > numeric[lower] and (higher, lower) != (paper_point, worst)]
     return statements
+
+
+def _best_against_the_rest(best: dict, others: list[dict], maximize: bool, over: str) -> str:
+    """The paper's best point against each other measured point, grouped by outcome: over seeds with
+    the best minus that point paired by seed, over rollouts with that point's pooled rate."""
+    def entry(row: dict) -> str:
+        if over == "rollouts":
+            return _point(row, over)
+        difference = paired_difference(best, row)
+        if difference is None:
+            return f"{row['point']} (no common seed)"
+        interval = f" [{difference['low']:+.3f}, {difference['high']:+.3f}]" if difference["low"] is not None else ""
+        return f"{row['point']} ({difference['mean']:+.3f}{interval} over seeds {', '.join(difference['seeds'])})"
+
+    outcomes = {"holds": [], "not resolved": [], "reversed": []}
+    for row in others:
+        outcomes[_compare(best, row, maximize, over)].append(entry(row))
+    named = {"holds": "holds (better by more than the interval)", "not resolved": "not resolved",
+             "reversed": "reversed (worse by more than the interval)"}
+    measure = f"{best['point']} minus it paired by seed" if over == "seeds" else "its pooled rate"
+    return (f"the paper's best point {best['point']} against each other measured point ({measure}; the paper ranks no "
+            "other): " + "; ".join(f"{named[outcome]} against {', '.join(rows)}" for outcome, rows in outcomes.items() if rows))
 
 
 def _paper_pair(higher: dict, lower: dict, numeric: dict[str, float], maximize: bool, over: str) -> str:

@@ -578,11 +578,12 @@ def test_a_cut_off_trials_fit_goes_on_from_its_last_checkpoint(small_store_dir, 
     """The cell of a trial a killed sweep left with a fit's last.ckpt (here: a fit stopped at step 1 of 2)
     runs again from that checkpoint, in a copy: the failed trial keeps its files, the new one gets the
     earlier part's TensorBoard events (the probe at step 0) and its recorded command is the one from the start."""
+    import torch
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from lift3dvla.cli import main as cli_main
     from lift3dvla.sweeps.runner import cell_key, reuse_key
-    from lift3dvla.sweeps.stages import fit_args
+    from lift3dvla.sweeps.stages import CUT_OFF_CKPT, cut_off_checkpoint, fit_args, run_trial_stages
 
     monkeypatch.chdir(tmp_path)
     path = tiny_sweep(tmp_path, small_store_dir, "cut", space={
@@ -621,6 +622,23 @@ def test_a_cut_off_trials_fit_goes_on_from_its_last_checkpoint(small_store_dir, 
     metrics = rerun.user_attrs["metrics"]["pretrain"]
     assert metrics["probe/mean/hand@step0"] == pytest.approx(cut_off[0])  # the report's start: the untrained encoder
     assert (killed_dir / "pretrain/checkpoints/last.ckpt").is_file()  # copied, not moved
+    # The resumed fit's last.ckpt is its own final one: beside a copied last.ckpt Lightning would have
+    # written last-v1.ckpt and left the copy's step-1 weights where evaluation and a later resume read.
+    checkpoints = Path(rerun.user_attrs["log_dir"]) / "pretrain/checkpoints"
+    steps = {p.name: torch.load(p, weights_only=True, map_location="cpu")["global_step"] for p in checkpoints.glob("*.ckpt")
+             if p.name.startswith("last") or p.name == CUT_OFF_CKPT}
+    assert steps == {"last.ckpt": 2, CUT_OFF_CKPT: 1}, steps
+    assert cut_off_checkpoint(checkpoints) == checkpoints / "last.ckpt"  # cut off again: it goes on from the newest
+    # A fit the cut-off trial had finished (killed in a later stage) saves nothing when it goes on: its
+    # checkpoint is put back as its last.ckpt, the one a finetune's evaluation reads.
+    shutil.copytree(checkpoints.parent, tmp_path / "runs/sweeps/cut-cpu/trial_9/pretrain")
+    run_trial_stages(sweep, point, 0, save_dir=Path("runs/sweeps/cut-cpu"), trial=9, trial_id=rerun._trial_id, storage=url,
+                     metrics={}, commands={})
+    finished = tmp_path / "runs/sweeps/cut-cpu/trial_9/pretrain/checkpoints"
+    assert torch.load(finished / "last.ckpt", weights_only=True, map_location="cpu")["global_step"] == 2
+    assert not (finished / CUT_OFF_CKPT).exists()
+    (checkpoints / "last.ckpt").unlink()
+    assert cut_off_checkpoint(checkpoints) == checkpoints / CUT_OFF_CKPT and cut_off_checkpoint(tmp_path) is None
 
 
 def test_a_pruned_trial_is_recorded_as_pruned(small_store_dir, tmp_path, monkeypatch, stages_in_process):

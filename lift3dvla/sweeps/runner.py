@@ -39,7 +39,8 @@ from optuna.trial import TrialState
 
 from lift3dvla.errors import first_line
 from lift3dvla.sweeps.spec import Param, Point, Sweep
-from lift3dvla.sweeps.stages import StageFailed, config_value, eval_options, merged_config, resolve_config, run_trial_stages
+from lift3dvla.sweeps.stages import (StageFailed, config_value, cut_off_checkpoint, eval_options, merged_config, resolve_config,
+                                     run_trial_stages)
 from lift3dvla.sweeps.storage import claim_lock
 
 log = logging.getLogger(__name__)
@@ -178,11 +179,11 @@ class Run:
 
     def _cut_off(self, key: str) -> optuna.trial.FrozenTrial | None:
         """This study's latest trial with this ``reuse_key`` (the same stages, configs and seed) that a killed
-        sweep left (failed as stale) with a fit's ``last.ckpt`` on this machine: its fits go on from there."""
+        sweep left (failed as stale) with a fit's checkpoint on this machine: its fits go on from there."""
         for old in sorted(self.study.get_trials(deepcopy=False, states=(TrialState.FAIL,)), key=lambda t: -t.number):
             old_dir = Path(old.user_attrs.get("log_dir", ""))
             if (old.user_attrs.get("reuse_key") == key and old.user_attrs.get("error", "").startswith(STALE)
-                    and any((old_dir / stage / "checkpoints" / "last.ckpt").is_file() for stage in FIT_STAGES)):
+                    and any(cut_off_checkpoint(old_dir / stage / "checkpoints") for stage in FIT_STAGES)):
                 return old
         return None
 

@@ -192,6 +192,15 @@ def eval_metrics(path: Path) -> dict[str, float]:
             "eval/successes": float(sum(t["successes"] for t in tasks)), "eval/episodes": float(sum(t["episodes"] for t in tasks))}
 
 
+CUT_OFF_CKPT = "cut-off.ckpt"  # a copied fit's checkpoint, renamed out of the way of the fit going on from it
+
+
+def cut_off_checkpoint(checkpoints: Path) -> Path | None:
+    """The checkpoint a fit copied from a cut-off trial goes on from: its ``last.ckpt``, newer than a
+    ``cut-off.ckpt`` (the one an earlier resume went on from) where both are there; None without either."""
+    return next((path for path in (checkpoints / "last.ckpt", checkpoints / CUT_OFF_CKPT) if path.is_file()), None)
+
+
 def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, trial: int, trial_id: int,
                      storage: str, metrics: dict[str, dict[str, float]], commands: dict[str, list[str]],
                      on_stage: Callable[[str], None] = lambda stage: None,
@@ -200,8 +209,8 @@ def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, t
     """Run the point's stages in order, filling in each stage's metrics and command as it goes (so a
     failed trial still records what it ran). ``reuse(stage)`` may hand over a pretrain stage another
     trial ran with the same inputs: (its log directory, its metrics, its command); it is then not run.
-    A fit stage whose directory already holds a ``last.ckpt`` resumes from it (``Run`` copies there the
-    fits of a trial a killed sweep cut off).
+    A fit stage whose directory already holds a checkpoint (``cut_off_checkpoint``) resumes from it
+    (``Run`` copies there the fits of a trial a killed sweep cut off).
     ``threads``: each stage process's torch threads (``stage_env``)."""
     trial_dir = save_dir / f"trial_{trial}"
     encoder = ckpt = None
@@ -220,11 +229,18 @@ def run_trial_stages(sweep: Sweep, point: Point, seed: int, *, save_dir: Path, t
             continue
         commands[stage] = fit_args(sweep, point, stage, seed=seed, save_dir=str(save_dir), trial=trial,
                                    trial_id=trial_id, encoder=encoder)
-        # A fit whose last.ckpt is here already (copied from the trial a killed sweep cut off) goes on from it;
-        # the command recorded is the one that reproduces it from the start.
+        # A fit whose checkpoint is here already (copied from the trial a killed sweep cut off) goes on from it;
+        # the command recorded is the one that reproduces it from the start. The checkpoint is renamed first:
+        # a ModelCheckpoint takes over no state saved in another directory, so beside a copied last.ckpt it
+        # would write last-v1.ckpt, and evaluation and a later resume would read the copy's old weights.
         checkpoints = log_dir / "checkpoints"
-        resume = ["--ckpt_path", str(checkpoints / "last.ckpt")] if (checkpoints / "last.ckpt").is_file() else []
+        resume = []
+        if (cut_off := cut_off_checkpoint(checkpoints)) is not None:
+            cut_off = cut_off.replace(checkpoints / CUT_OFF_CKPT)
+            resume = ["--ckpt_path", str(cut_off)]
         run_stage(stage, commands[stage] + resume, trial_dir / f"{stage}.log", storage, threads)
+        if resume and not (checkpoints / "last.ckpt").exists():  # the copied fit had finished: nothing was left to save
+            (checkpoints / CUT_OFF_CKPT).replace(checkpoints / "last.ckpt")
         metrics[stage] = scalars(log_dir)
         if stage == "pretrain":
             encoder = str(checkpoints / "encoder.pt")

@@ -245,8 +245,13 @@ def _paired(a: dict, b: dict, over: str) -> str:
     difference = paired_difference(a, b) if over == "seeds" else None
     if difference is None:
         return ""
+    return f" ({a['point']} - {b['point']} paired over seeds {', '.join(difference['seeds'])}: {_signed(difference)})"
+
+
+def _signed(difference: dict) -> str:
+    """A paired difference's mean and interval: "+0.030 [+0.005, +0.055]", or the mean alone on one seed."""
     interval = f" [{difference['low']:+.3f}, {difference['high']:+.3f}]" if difference["low"] is not None else ""
-    return f" ({a['point']} - {b['point']} paired over seeds {', '.join(difference['seeds'])}: {difference['mean']:+.3f}{interval})"
+    return f"{difference['mean']:+.3f}{interval}"
 
 
 def ordering_statements(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> list[str]:
@@ -318,8 +323,7 @@ def _best_against_the_rest(best: dict, others: list[dict], maximize: bool, over:
         difference = paired_difference(best, row)
         if difference is None:
             return f"{row['point']} (no common seed)"
-        interval = f" [{difference['low']:+.3f}, {difference['high']:+.3f}]" if difference["low"] is not None else ""
-        return f"{row['point']} ({difference['mean']:+.3f}{interval} over seeds {', '.join(difference['seeds'])})"
+        return f"{row['point']} ({_signed(difference)} over seeds {', '.join(difference['seeds'])})"
 
     outcomes = {"holds": [], "not resolved": [], "reversed": []}
     for row in others:

@@ -887,7 +887,10 @@ def test_each_point_gets_the_t_interval_of_its_seeds():
     ({"1x1": [0.80, 0.82, 0.81], "4x4": [0.50, 0.52, 0.51]}, ["our best point: 1x1", "is below our best 1x1",
                                                               "does not hold", "4x4 above 1x1 (paper: 87.7 vs 82.5): reversed"]),
     ({"1x1": [0.40, 0.90, 0.60], "4x4": [0.50, 0.95, 0.62]}, ["our best point: 4x4", "4x4 above 1x1 (paper: 87.7 vs 82.5): not resolved"]),
-    ({"1x1": [0.80, 0.82, 0.81], "4x4": [0.40, 0.95, 0.50]}, ["within the interval of our best 1x1", "not resolved against the paper"]),
+    ({"1x1": [0.60, 0.75, 0.90], "4x4": [0.50, 0.72, 0.64]}, ["within the interval of our best 1x1", "not resolved against the paper"]),
+    # 4x4's mean (0.617) lies below 1x1's interval [0.785, 0.835], but their paired difference holds 0
+    ({"1x1": [0.80, 0.82, 0.81], "4x4": [0.40, 0.95, 0.50]}, ["is below our best 1x1 (0.810 [", "not by more than the interval (1x1 - 4x4",
+                                                              "not resolved against the paper"]),
 ])
 def test_ordering_statements_say_whether_the_papers_ordering_holds(ours, expect):
     from lift3dvla.sweeps.report import ordering_statements, summarize

@@ -295,9 +295,11 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
             statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)}, without "
                               f"intervals to compare{_paired(ours, best, over)}: not resolved against the paper")
         else:  # not resolved; where the two have different seeds, the paired difference shown may even favour the paper's
+            # "within" only where its value lies inside our best's interval; otherwise, over rollouts the
+            # intervals overlap, over seeds the paired difference holds 0
             value, low, high, _ = OVER[over]
             where = (f"within the interval of our best {_point(ours, over)}" if ours[low] <= best[value] <= ours[high]
-                     else f"below our best {_point(ours, over)}, not by more than the interval")  # the intervals overlap
+                     else f"below our best {_point(ours, over)}, not by more than the interval")
             statements.append(f"the paper's best point {_point(best, over)} is {where}"
                               f"{_paired(ours, best, over)}: not resolved against the paper")
         others = [r for r in measured if r is not best]

@@ -219,15 +219,16 @@ def test_a_study_name_clash_with_another_search_space_is_refused(small_store_dir
     assert trials_of("clash", url) == []
 
 
-def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch):
+def test_set_points_and_seeds_pick_a_smaller_run(capsys, monkeypatch, tmp_path):
     monkeypatch.chdir(ROOT)
     _without_preflight(monkeypatch)
     argv = ["sweeps/mask_ratio.yaml", "--dry-run", "--level", "confirmation", "--points", "0.2,0.9", "--seeds", "1",
-            "--set", "pretrain.trainer.max_steps=7", "--set", "evaluate.episodes=3"]
+            "--set", "pretrain.trainer.max_steps=7", "--set", "evaluate.episodes=3",
+            "--storage", f"sqlite:///{tmp_path / 'none.db'}"]  # not this checkout's runs/: no screening to read
     assert sweep_main(argv) == 0
     out = capsys.readouterr().out
     assert "2 trials (2 points x 1 seeds)" in out and "point 0.6" not in out and "screening's best" not in out
-    assert "point 0.2 (paper: -; chosen as --points): trial 0 seed 1" in out and out.count("--trainer.max_steps=7") == 2
+    assert "point 0.2 (paper: -; chosen as grid end, --points): trial 0 seed 1" in out and out.count("--trainer.max_steps=7") == 2
     assert out.count("--episodes 3") == 2
     path, level = ROOT / "sweeps/mask_ratio.yaml", "confirmation"
     full, smaller = load_sweep(path, level=level), load_sweep(
@@ -1107,6 +1108,25 @@ def test_the_confirmation_rolls_out_the_screenings_best_the_papers_and_the_ends(
     sweep = confirm(load_sweep(two_level_sweep(tmp_path, tmp_path), level="confirmation"), url)
     assert sweep.chosen == expect
     assert sweep.only_points == tuple(expect) and [p.label for p, _ in sweep.cells()] == [p for p in expect for _ in (0, 1)]
+
+
+def test_points_picked_by_hand_keep_the_reasons_the_selectors_give_them(tmp_path):
+    """--points needs no screening; a point the file's selectors name is still reported as what it is."""
+    from lift3dvla.sweeps.levels import confirm
+    from lift3dvla.sweeps.spec import BY_HAND
+
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    sweep = load_sweep(two_level_sweep(tmp_path, tmp_path), only_points=["0.4", "0.5", "0.75", "0.6"], level="confirmation")
+    before = confirm(sweep, url)  # no storage yet: the file's reasons alone, and no storage file made
+    assert before.chosen == {"0.4": [BY_HAND], "0.5": ["paper's best", BY_HAND], "0.75": ["grid end", BY_HAND], "0.6": [BY_HAND]}
+    assert not (tmp_path / "optuna.db").exists()
+    _screened(url, "levels-cpu-screen", {"0.4": [0.6, 0.6], "0.6": [0.2, 0.3]})
+    picked = confirm(sweep, url)
+    assert picked.only_points == ("0.4", "0.5", "0.75", "0.6") and [p.label for p, _ in picked.cells()] == [
+        p for p in ("0.4", "0.5", "0.6", "0.75") for _ in (0, 1)]
+    assert picked.chosen["0.4"] == ["screening's best", BY_HAND] and picked.chosen["0.6"] == [BY_HAND]
+    stored = open_study(picked, open_storage(url)).user_attrs["chosen"]  # what sweep-report's `chosen` column reads
+    assert stored == {"0.4": ["screening's best"], "0.5": ["paper's best"], "0.75": ["grid end"], "0.6": [BY_HAND]}
 
 
 def test_a_confirmations_reasons_follow_the_screenings_best_across_runs(tmp_path):

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from lift3dvla.parsing import OneLineArgumentParser
@@ -177,12 +176,10 @@ def _check(args: argparse.Namespace, sweep, url: str):
     from lift3dvla.sweeps.validate import validate
 
     normalize_url(url)  # a URL we cannot open, before the pre-flight's work
-    if sweep.level == "confirmation" and args.points is None:
+    if sweep.level == "confirmation":
         from lift3dvla.sweeps.levels import confirm
 
         sweep = confirm(sweep, url, required=not args.dry_run)
-    elif sweep.level == "confirmation":  # picked by hand: no screening needed
-        sweep = replace(sweep, chosen={label: [BY_HAND] for label in sweep.only_points})
     build_pruner(sweep.pruner)
     points = sweep.grid_points() if sweep.sampler["name"] == "grid" else [_example_point(sweep)]
     validate(sweep, points)

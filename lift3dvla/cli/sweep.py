@@ -77,7 +77,7 @@ def dry_run(sweep, points, runs_dir: str = "runs/sweeps") -> None:
         chosen = {point.label for point, _ in cells}
         print(f"{len(cells)} trials ({len(chosen)} points x {len(cells) // max(len(chosen), 1)} seeds):")
     reasons = {reason for point_reasons in sweep.chosen.values() for reason in point_reasons}
-    # The best is not known yet, unless it is chosen already or the points are picked by hand (no selectors then).
+    # The best is not known yet, unless it is chosen already or the points are picked by hand (only those run then).
     if sweep.level == "confirmation" and "best" in sweep.selectors and not reasons & {REASONS["best"], BY_HAND}:
         print(f"  (and the screening's best point, once the study {sweep.screening_study!r} has a complete trial)")
     numbers = {}

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import getpass
 import json
+import math
 import os
 import re
 import shutil
@@ -747,7 +748,8 @@ def _drawn_study(url: str, name: str, plot: str, labels: list[str], paper: dict,
                        "space": ["point"], "description": "drawn by the test", "level": level,
                        "chosen": {label: ["grid end"] for label in labels} if level == "confirmation" else {}}.items():
         study.set_user_attr(key, value)
-    rollouts = lambda value: {"successes": round(10 * value), "episodes": 10} if level == "confirmation" else {}  # noqa: E731
+    rollouts = lambda value: {"successes": round(10 * value), "episodes": 10,  # noqa: E731
+                              "metrics": {"pretrain": {"probe/mean/object": 0.7 + value / 10}}} if level == "confirmation" else {}
     distributions = {"point": optuna.distributions.CategoricalDistribution(labels),
                      "seed": optuna.distributions.CategoricalDistribution([0, 1])}
     for seed in (0, 1):
@@ -781,7 +783,7 @@ def test_ablations_notebook_runs_headless_and_writes_figures(e2e, tmp_path):
             os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
     written = sorted(p.name for p in figures.glob("*.png"))
     assert {"e2e-cpu.png", "e2e-cpu_curves.png", "bars.png", "table.png", "pair-screen.png", "pair-confirm.png",
-            "pair-levels.png"} <= set(written), written
+            "pair-levels.png", "screening-vs-rollouts.png"} <= set(written), written
 
 
 # --- the report's intervals and ordering statements ------------------------------------------------
@@ -1241,6 +1243,8 @@ def test_two_levels_run_in_order_and_the_report_shows_each(small_store_dir, tmp_
     printed = capsys.readouterr().out
     assert printed.startswith("study both-cpu-confirm, confirmation level of the screening study both-cpu-screen"), printed
     assert "pooled rollouts (Wilson intervals):" in printed and "screening's best" in printed, printed
+    # The made-up probe and rollouts rank the points alike: the report reads the screening's metric from its study.
+    assert "the screening's probe/mean/object against the rollouts, over 8 trials" in printed and "they rank alike" in printed, printed
     import csv
 
     rows = {r["point"]: r for r in csv.DictReader(out_csv.open())}
@@ -1353,6 +1357,70 @@ def test_ordering_over_pooled_rollouts_uses_the_wilson_intervals():
     assert ordering_statements(summarize(_measured_study({"a": [0.5]}, {})), over="rollouts") == ["no point has recorded rollouts"]
     table = format_table(rows, markdown=True)  # a seed's successes of its rollouts, not its rate
     assert "| 1x1 | 3 | s0 0/10, s1 6/10, s2 0/10 |" in table and "| 4x4 | 3 | s0 10/10, s1 3/10, s2 10/10 |" in table, table
+
+
+def test_a_tie_for_the_best_point_is_said_and_the_papers_best_among_the_tied_is_the_one_compared():
+    # Depth 1 and 16 at 43 of 100 each (23 + 20 against 25 + 18): neither is our best alone.
+    from lift3dvla.sweeps.report import ordering_statements, summarize
+
+    paper = {"1": 84.3, "16": 87.2}
+    rows = summarize(_rollout_study({"1": [(23, 50), (20, 50)], "16": [(25, 50), (18, 50)]}, paper))
+    for over in ("seeds", "rollouts"):
+        text = "\n".join(ordering_statements(rows, over=over))
+        assert "our best point: 16 (0.430 [" in text and "), tied with 1 (0.430 [" in text, text
+        assert "the paper's best point 16 (0.430 [" in text and "is our best too, tied with 1" in text, text
+        assert "16 above 1 (paper: 87.2 vs 84.3): not resolved" in text and "-0.000" not in text, text
+    # A tie the paper's best is not part of: the first in grid order, the other named beside it.
+    rows = summarize(_rollout_study({"2": [(20, 50)], "4": [(20, 50)], "16": [(10, 50)]}, {"16": 87.2, "2": 86.1}))
+    text = "\n".join(ordering_statements(rows, over="rollouts"))
+    assert "our best point: 2 (0.400 [" in text and "tied with 4 (0.400 [" in text and "16 (0.200" in text, text
+    assert "tied with" not in "\n".join(ordering_statements(summarize(_rollout_study({"1": [(21, 50)], "16": [(20, 50)]}, paper))))
+
+
+def _confirmation_trials(probes_and_successes, reused=()):
+    """Complete confirmation trials with a recorded pretraining probe and 50 rollouts each; those in
+    ``reused`` recorded from another study's trial, and one RGB trial with no pretraining."""
+    trials = []
+    for i, (probe, successes) in enumerate(probes_and_successes):
+        extra = {"reused_from": "other-confirm trial 0"} if i in reused else {}
+        trials.append(optuna.trial.create_trial(value=successes / 50, user_attrs={
+            "point": str(i), "seed": 0, "successes": successes, "episodes": 50, **extra,
+            "metrics": {"pretrain": {"probe/mean/object": probe}, "evaluate": {"rollout/success_mean": successes / 50}}}))
+    trials.append(optuna.trial.create_trial(value=0.1, user_attrs={"point": "rgb", "seed": 0, "successes": 5, "episodes": 50,
+                                                                   "metrics": {"evaluate": {"rollout/success_mean": 0.1}}}))
+    return trials
+
+
+def test_the_screenings_objective_is_ranked_against_the_rollouts_with_an_interval():
+    from scipy.stats import norm
+
+    from lift3dvla.sweeps.report import screening_against_rollouts, screening_pairs, screening_statement
+
+    data = [(0.78, 13), (0.83, 21), (0.81, 27), (0.82, 22), (0.71, 20), (0.84, 25)]
+    trials = _confirmation_trials(data + [(0.80, 40)], reused={6})
+    assert [(p["point"], p["objective"], p["successes"]) for p in screening_pairs(trials, "probe/mean/object")] == \
+        [(str(i), probe, successes) for i, (probe, successes) in enumerate(data)]
+    found = screening_against_rollouts(trials, "probe/mean/object")
+    # Brute force: Pearson's r of the ranks (no ties here), and Fisher's z by hand.
+    def ranks(values):
+        return [sorted(values).index(v) + 1 for v in values]
+    a, b = ranks([p for p, _ in data]), ranks([s for _, s in data])
+    mean = (len(data) + 1) / 2
+    rho = sum((x - mean) * (y - mean) for x, y in zip(a, b)) / sum((x - mean) ** 2 for x in a)
+    half = norm.ppf(0.975) * ((1 + rho**2 / 2) / (len(data) - 3)) ** 0.5
+    assert found["n"] == 6 and found["rho"] == pytest.approx(rho)  # the reused trial and the RGB one are left out
+    assert (found["low"], found["high"]) == pytest.approx((math.tanh(math.atanh(rho) - half), math.tanh(math.atanh(rho) + half)))
+    assert f"Spearman {rho:+.2f} [" in screening_statement(found, "probe/mean/object") and "not resolved" in screening_statement(found, "m")
+    # Successes flipped: the correlation flips; eight trials in one order resolve it.
+    flipped = screening_against_rollouts(_confirmation_trials([(p, 50 - s) for p, s in data]), "probe/mean/object")
+    assert flipped["rho"] == pytest.approx(-rho)
+    aligned = screening_against_rollouts(_confirmation_trials([(0.7 + i / 100, 10 + i) for i in range(8)]), "probe/mean/object")
+    assert aligned["rho"] == pytest.approx(1.0) and "rank alike by more than the interval" in screening_statement(aligned, "m")
+    against = screening_against_rollouts(_confirmation_trials([(0.7 + i / 100, 30 - i) for i in range(8)]), "probe/mean/object")
+    assert "rank oppositely by more than the interval" in screening_statement(against, "m")
+    assert screening_against_rollouts(_confirmation_trials(data[:3]), "probe/mean/object") is None
+    constant = screening_against_rollouts(_confirmation_trials([(p, 20) for p, _ in data]), "probe/mean/object")
+    assert math.isnan(constant["rho"]) and "no ranking" in screening_statement(constant, "m")
 
 
 def test_a_paired_rollout_difference_is_never_narrower_than_the_rollouts_sampling_noise():

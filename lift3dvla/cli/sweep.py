@@ -227,21 +227,30 @@ def report_main(argv: list[str]) -> int:
         print(f"lift3dvla sweep-report: {error}", file=sys.stderr)
         return 2
     rows = summarize(study)
-    print(_report(args.study, study, rows))
+    screening_metric = None  # what a confirmation's encoders were screened by, where that study is in the storage
+    if study.user_attrs.get("screening_study"):
+        try:
+            screening_metric = load_study(study.user_attrs["screening_study"], args.storage).user_attrs.get("definition", {}).get("metric")
+        except SweepError:
+            pass
+    print(_report(args.study, study, rows, screening_metric=screening_metric))
     if args.out:
         write_csv(rows, args.out)
         print(f"wrote {args.out}")
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(_report(args.study, study, rows, markdown=True) + "\n")
+        Path(args.markdown).write_text(_report(args.study, study, rows, markdown=True, screening_metric=screening_metric) + "\n")
         print(f"wrote {args.markdown}")
     return 0
 
 
-def _report(name: str, study, rows: list[dict], markdown: bool = False) -> str:
+def _report(name: str, study, rows: list[dict], markdown: bool = False, screening_metric: str | None = None) -> str:
     """The printed report: what the columns are, the table, the ordering statements (over seeds, and over
-    pooled rollouts where there are some); ``markdown``: the same as Markdown, for docs and notebooks."""
-    from lift3dvla.sweeps.report import format_table, machines_statement, ordering_statements, points_not_run
+    pooled rollouts where there are some), and at a confirmation whose screening study is known
+    (``screening_metric``) whether that objective ranks its trials as their rollouts do; ``markdown``:
+    the same as Markdown, for docs and notebooks."""
+    from lift3dvla.sweeps.report import (format_table, machines_statement, ordering_statements, points_not_run,
+                                         screening_against_rollouts, screening_statement)
 
     rollouts = any(r["episodes"] for r in rows)
     not_run = points_not_run(study)
@@ -253,6 +262,9 @@ def _report(name: str, study, rows: list[dict], markdown: bool = False) -> str:
     if rollouts:
         parts += ["pooled rollouts (Wilson intervals):",
                   "\n".join(f"- {line}" for line in ordering_statements(rows, direction, over="rollouts"))]
+    if rollouts and screening_metric:
+        parts.append(screening_statement(screening_against_rollouts(study.get_trials(deepcopy=False), screening_metric),
+                                         screening_metric))
     machines = machines_statement(study)
     if machines:
         parts.append(machines)

@@ -142,6 +142,53 @@ def machines_statement(study: optuna.Study) -> str | None:
             f"bf16-mixed or on a GPU, {unrecorded} not recorded (run before trials recorded their machine)")
 
 
+def screening_pairs(trials: list[optuna.trial.FrozenTrial], metric: str) -> list[dict]:
+    """Each complete confirmation trial with rollouts and ``metric`` recorded by its pretraining (its own
+    fit, or the screening trial's it reused): point, seed, that objective, successes and episodes; not the
+    trials recorded from another study's (``reused_from``), so one fit counts once when studies are pooled."""
+    pairs = []
+    for t in trials:
+        if t.state != TrialState.COMPLETE or not t.user_attrs.get("episodes") or t.user_attrs.get("reused_from"):
+            continue
+        recorded = [m[metric] for m in t.user_attrs.get("metrics", {}).values() if metric in m]
+        if recorded:
+            pairs.append({"point": t.user_attrs.get("point"), "seed": t.user_attrs.get("seed"), "objective": recorded[0],
+                          "successes": t.user_attrs["successes"], "episodes": t.user_attrs["episodes"]})
+    return pairs
+
+
+def screening_against_rollouts(trials: list[optuna.trial.FrozenTrial], metric: str) -> dict | None:
+    """Whether the screening's objective ranks encoders as their rollouts do: Spearman's rank correlation
+    of ``screening_pairs``' objective and success rate, with a 95% interval (Fisher's z, Bonett and
+    Wright's standard error sqrt((1 + rho^2/2) / (n - 3))); None under 4 trials, where that error is
+    undefined. ``rho`` is NaN where either side is constant."""
+    from scipy.stats import norm, spearmanr
+
+    pairs = screening_pairs(trials, metric)
+    if len(pairs) < 4:
+        return None
+    objectives, rates = [p["objective"] for p in pairs], [p["successes"] / p["episodes"] for p in pairs]
+    constant = len(set(objectives)) == 1 or len(set(rates)) == 1
+    rho = math.nan if constant else float(spearmanr(objectives, rates).statistic)
+    low = high = math.nan
+    if math.isfinite(rho):
+        z, half = math.atanh(max(-0.9999, min(0.9999, rho))), norm.ppf(0.975) * math.sqrt((1 + rho**2 / 2) / (len(pairs) - 3))
+        low, high = math.tanh(z - half), math.tanh(z + half)
+    return {"n": len(pairs), "rho": rho, "low": low, "high": high}
+
+
+def screening_statement(found: dict | None, metric: str) -> str:
+    """``screening_against_rollouts`` as a statement for a report."""
+    if found is None:
+        return f"the screening's {metric} against the rollouts: fewer than 4 trials with both, no rank correlation yet"
+    head = f"the screening's {metric} against the rollouts, over {found['n']} trials (each its own encoder): "
+    if not math.isfinite(found["rho"]):
+        return head + "one of the two is the same in every trial, so no ranking"
+    verdict = ("they rank alike by more than the interval" if found["low"] > 0 else
+               "they rank oppositely by more than the interval" if found["high"] < 0 else "not resolved, the interval holds 0")
+    return head + f"Spearman {found['rho']:+.2f} [{found['low']:+.2f}, {found['high']:+.2f}]: {verdict}"
+
+
 def points_not_run(study: optuna.Study) -> list[str]:
     """The grid points the study's level does not run (at a screening: the choices without pretraining,
     such as the RGB baseline), from its stored definition; they get no row, also where the paper has them."""
@@ -198,7 +245,8 @@ def summarize(study: optuna.Study) -> list[dict]:
 
 
 def best_row(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> dict | None:
-    """The row with the best value (mean over seeds, or pooled rollout rate); the first in grid order on a tie."""
+    """The row with the best value (mean over seeds, or pooled rollout rate); the first in grid order on
+    a tie (what a confirmation's selector picks; ``ordering_statements`` names every tied point)."""
     value, _, _, count = OVER[over]
     measured = [r for r in rows if r[count]]
     sign = 1 if direction == "maximize" else -1
@@ -251,7 +299,8 @@ def _paired(a: dict, b: dict, over: str) -> str:
 def _signed(difference: dict) -> str:
     """A paired difference's mean and interval: "+0.030 [+0.005, +0.055]", or the mean alone on one seed."""
     interval = f" [{difference['low']:+.3f}, {difference['high']:+.3f}]" if difference["low"] is not None else ""
-    return f"{difference['mean']:+.3f}{interval}"
+    mean = round(difference["mean"], 12) + 0.0  # a tie's rounding error prints +0.000, not -0.000
+    return f"{mean:+.3f}{interval}"
 
 
 def ordering_statements(rows: list[dict], direction: str = "maximize", over: str = "seeds") -> list[str]:
@@ -272,13 +321,21 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     papers = {r["point"]: r["paper"] for r in rows if r["paper"] != ""}
     numeric = paper_numbers(papers)
     by_label = {r["point"]: r for r in measured}
-    statements = [f"our best point: {_point(ours, over)}"]
+    paper_point = paper_best(papers)
+    # Whole successes tie often (43/100 at two points): a tie is said, and where the paper's best is
+    # among the tied points it is the one compared, so the report never ranks one tied point above another.
+    value = OVER[over][0]
+    tied = [r for r in measured if math.isclose(r[value], ours[value], rel_tol=1e-9, abs_tol=1e-12)]
+    if paper_point in by_label and by_label[paper_point] in tied:
+        ours = by_label[paper_point]
+    others_tied = [r for r in tied if r is not ours]
+    statements = [f"our best point: {_point(ours, over)}"
+                  + (f", tied with {', '.join(_point(r, over) for r in others_tied)}" if others_tied else "")]
     if over == "seeds" and ours["gain"] != "":
         interval = f" [{ours['gain_low']:+.3f}, {ours['gain_high']:+.3f}]" if ours["gain_low"] != "" else " (one seed, no interval)"
         beats = [r["point"] for r in measured if r["gain_low"] != "" and (r["gain_low"] > 0 if maximize else r["gain_high"] < 0)]
         statements.append(f"our best point against the start (the objective at step 0, before training): {ours['gain']:+.3f}"
                           f"{interval}; points better than their start by more than the interval: {', '.join(beats) or 'none'}")
-    paper_point = paper_best(papers)
     if paper_point is None:
         return statements + ["the paper gives no number for a measured point: no ordering to check"]
     worst = min(numeric, key=numeric.get) if len(numeric) >= 2 else None
@@ -287,7 +344,8 @@ def ordering_statements(rows: list[dict], direction: str = "maximize", over: str
     else:
         best = by_label[paper_point]
         if best is ours:
-            statements.append(f"the paper's best point {_point(best, over)} is our best too")
+            statements.append(f"the paper's best point {_point(best, over)} is our best too"
+                              + (f", tied with {', '.join(r['point'] for r in others_tied)}" if others_tied else ""))
         elif _compare(ours, best, maximize, over) == "holds":
             statements.append(f"the paper's best point {_point(best, over)} is below our best {_point(ours, over)} by more than "
                               f"the interval{_paired(ours, best, over)}: the paper's ordering does not hold")

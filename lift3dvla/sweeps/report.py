@@ -150,9 +150,9 @@ def screening_pairs(trials: list[optuna.trial.FrozenTrial], metric: str) -> list
     for t in trials:
         if t.state != TrialState.COMPLETE or not t.user_attrs.get("episodes") or t.user_attrs.get("reused_from"):
             continue
-        recorded = [m[metric] for m in t.user_attrs.get("metrics", {}).values() if metric in m]
-        if recorded:
-            pairs.append({"point": t.user_attrs.get("point"), "seed": t.user_attrs.get("seed"), "objective": recorded[0],
+        pretrain = t.user_attrs.get("metrics", {}).get("pretrain", {})
+        if metric in pretrain:
+            pairs.append({"point": t.user_attrs.get("point"), "seed": t.user_attrs.get("seed"), "objective": pretrain[metric],
                           "successes": t.user_attrs["successes"], "episodes": t.user_attrs["episodes"]})
     return pairs
 
